@@ -1,0 +1,1 @@
+"""m2r services: one package per process (master, ingest, trainer, robot) plus shared plumbing."""

@@ -1,0 +1,44 @@
+"""Flags every service shares (`--config`, `--connect`) and how they combine with the config file."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
+
+
+def add_service_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, metavar="FILE", help="TOML config file (see deploy/)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; replaces [zenoh] connect)",
+    )
+    parser.add_argument("--fleet", help="fleet name, the second chunk of every key (default: from config)")
+
+
+def load_service_config(args: argparse.Namespace, section: str, cls: type[T]):
+    """The validated config for a service, with command-line flags applied over the file.
+
+    Returns None after printing the error when the config or a flag is invalid: callers exit with 2.
+    """
+    from services.common.config import load_service_config as load
+    from services.common.errors import M2RError
+    from services.common.keys import check_name
+
+    try:
+        cfg = load(args.config, section, cls)
+        if args.connect:
+            cfg.common.zenoh = dataclasses.replace(cfg.common.zenoh, connect=list(args.connect))
+        if args.fleet:
+            cfg.common.fleet = args.fleet
+        check_name("fleet", cfg.common.fleet)
+        return cfg
+    except M2RError as e:
+        print(f"m2r {section}: bad configuration: {e}", file=sys.stderr)
+        return None

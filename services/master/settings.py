@@ -1,0 +1,29 @@
+"""Settings of `m2r master` (the `[master]` section): the station and the rates of its streams."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from services.common.config import limits
+
+
+@dataclass
+class StreamRates:
+    """Nominal capture rate of each stream, Hz (rig defaults: encoders 100, F/T 500, gaze 120, stereo 10)."""
+
+    joints: float = field(default=100.0, metadata=limits(min=1.0, max=2000.0))
+    wrench: float = field(default=500.0, metadata=limits(min=1.0, max=5000.0))
+    gaze: float = field(default=120.0, metadata=limits(min=1.0, max=1000.0))
+    stereo: float = field(default=10.0, metadata=limits(min=0.5, max=120.0))
+
+
+@dataclass
+class MasterSettings:
+    station: str = "station-1"
+    rig: Literal["sim", "replay", "hardware"] = "sim"
+    rates_hz: StreamRates = field(default_factory=StreamRates)
+    # Path of the calibration artifact applied to FK(encoders); empty: publish uncalibrated poses.
+    calibration: str = ""
+    # Spool on disk for unacknowledged messages; recording stops loudly when it is full.
+    spool_max_bytes: int = field(default=2 << 30, metadata=limits(min=1 << 20))

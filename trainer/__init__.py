@@ -1,0 +1,1 @@
+"""The trainer: the paper's networks, datasets from the shard catalog, the model registry."""
