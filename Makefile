@@ -19,7 +19,6 @@ setup: $(INSTALLED) $(GENERATED)
 
 $(INSTALLED): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true
 	touch $@

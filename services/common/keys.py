@@ -87,6 +87,9 @@ class FleetKeys:
     def ack(self, station: str) -> str:
         return f"{self.prefix}/ingest/ack/{check_name('station', station)}"
 
+    def ingest_status(self) -> str:
+        return f"{self.prefix}/ingest/status"
+
     # -- models -----------------------------------------------------------------------------------------
     def model_announce(self, policy: str) -> str:
         return f"{self.prefix}/models/{check_name('policy', policy)}/announce"

@@ -26,4 +26,8 @@ class MasterSettings:
     # Path of the calibration artifact applied to FK(encoders); empty: publish uncalibrated poses.
     calibration: str = ""
     # Spool on disk for unacknowledged messages; recording stops loudly when it is full.
-    spool_max_bytes: int = field(default=2 << 30, metadata=limits(min=1 << 20))
+    spool_max_bytes: int = field(default=2 << 30, metadata=limits(min=1 << 10))
+    # Until acknowledged, an episode's closing event is put again this often, s (docs/delivery.md).
+    end_repeat_s: float = field(default=2.0, metadata=limits(min=0.05, max=60.0))
+    # Simulated and replayed rigs: play their capture clock at this multiple of real time (0: flat out).
+    pace: float = field(default=1.0, metadata=limits(min=0.0, max=100.0))

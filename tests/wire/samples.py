@@ -8,6 +8,7 @@ from m2r.v1 import (
     gaze_pb2,
     geometry_pb2,
     header_pb2,
+    ingest_pb2,
     joints_pb2,
     models_pb2,
     robot_pb2,
@@ -114,6 +115,15 @@ def all_messages(jpeg: bytes = b"\xff\xd8fake-jpeg\xff\xd9") -> dict[str, object
             episode_uid="0f" * 16,
             stream=S.STREAM_WRENCH,
             ranges=[delivery_pb2.SeqRange(first=3, last=5), delivery_pb2.SeqRange(first=9, last=9)],
+        ),
+        "IngestStatus": ingest_pb2.IngestStatus(
+            ingest_id="ingest-1",
+            stamp_wall_ns=1_797_000_000_600_000_000,
+            stations=[
+                ingest_pb2.StationCounters(station="station-1", episodes_committed=3, messages_written=9000)
+            ],
+            rejected={"oversized": 1, "undecodable": 2},
+            bytes_written=123456,
         ),
         "ModelAnnouncement": models_pb2.ModelAnnouncement(
             policy="bottle-cap",

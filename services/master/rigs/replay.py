@@ -1,0 +1,81 @@
+"""The replay rig: re-publishes recorded shards at their original timing (capture stamps preserved
+relative to the episode start), as a station would have sent them."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from m2r.v1 import events_pb2
+from services.common import wire
+from services.common.errors import M2RError
+from services.master.rig import EpisodeInfo, Sample
+
+TOPIC_STREAM = {f"/{s}": s for s in wire.STREAM_MESSAGES}
+
+
+class ReplayEpisode:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.task_success = False
+        self._messages = list(self._read())
+        start = next(
+            (m for s, m in self._messages if s == "events" and m.WhichOneof("kind") == "start"), None
+        )
+        if start is None:
+            raise M2RError(f"shard {path} has no episode start event")
+        self.info = EpisodeInfo(task=start.start.task, bottle=start.start.bottle, seed=start.start.seed)
+        self.start_mono_ns = start.header.capture_mono_ns
+
+    def _read(self) -> Iterator[tuple[str, object]]:
+        try:
+            with open(self.path, "rb") as f:
+                for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+                    stream = TOPIC_STREAM.get(channel.topic)
+                    if stream is not None:
+                        yield stream, wire.decode(wire.STREAM_MESSAGES[stream], message.data)
+        except FileNotFoundError:
+            raise M2RError(f"shard {self.path} does not exist") from None
+
+    def __iter__(self) -> Iterator[Sample]:
+        # The agent writes its own start/end events; the recorded subtask boundaries are replayed.
+        for stream, message in self._messages:
+            if stream == "events":
+                kind = message.WhichOneof("kind")
+                if kind == "end":
+                    self.task_success = message.end.task_success
+                if kind != "subtask":
+                    continue
+            offset = message.header.capture_mono_ns - self.start_mono_ns
+            message.ClearField("header")
+            data = message if stream != "events" else events_pb2.EpisodeEvent(subtask=message.subtask)
+            yield Sample(stream, self.start_mono_ns + offset, None, data)
+
+
+class ReplayRig:
+    name = "replay"
+
+    def __init__(self, shards: list[str]) -> None:
+        self.paths = [Path(p) for p in shards]
+        missing = [str(p) for p in self.paths if not p.exists()]
+        if missing:
+            raise M2RError(f"shard(s) not found: {', '.join(missing)}")
+
+    @property
+    def rates_hz(self) -> dict[str, float]:
+        from services.master.settings import StreamRates
+
+        r = StreamRates()
+        return {"joints": r.joints, "wrench": r.wrench, "gaze": r.gaze, "stereo": r.stereo}
+
+    def connect(self) -> None:
+        pass
+
+    def episodes(self) -> Iterator[ReplayEpisode]:
+        for path in self.paths:
+            yield ReplayEpisode(path)
+
+    def disconnect(self) -> None:
+        pass
