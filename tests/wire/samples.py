@@ -77,7 +77,12 @@ def all_messages(jpeg: bytes = b"\xff\xd8fake-jpeg\xff\xd9") -> dict[str, object
     )
     rates = [events_pb2.StreamRate(stream=S.STREAM_WRENCH, rate_hz=500.0)]
     return {
-        "JointState": joints_pb2.JointState(header=header(S.STREAM_JOINTS), left=arm(0.0), right=arm(1.0)),
+        "JointState": joints_pb2.JointState(
+            header=header(S.STREAM_JOINTS),
+            left=arm(0.0),
+            right=arm(1.0),
+            sim_truth=joints_pb2.SimTruth(active_arm="left", local_action=True, cap_angle_rad=0.5),
+        ),
         "Wrench": wrench_pb2.Wrench(header=header(S.STREAM_WRENCH), left=arm_wrench(1), right=arm_wrench(-1)),
         "Gaze": gaze_pb2.Gaze(
             header=header(S.STREAM_GAZE),
