@@ -151,6 +151,15 @@ class MasterAgent:
 
     def _record(self, publish, stop: threading.Event, episodes: int | None) -> None:
         self.rig.connect()
+        # A rig that blocks waiting for its operator (the hardware pedal) is told to stop when we are.
+        rig_stop = getattr(self.rig, "stop", None)
+        if rig_stop is not None:
+
+            def stop_rig_when_stopped() -> None:
+                stop.wait()
+                rig_stop()
+
+            threading.Thread(target=stop_rig_when_stopped, daemon=True).start()
         try:
             for episode in self.rig.episodes():
                 if stop.is_set() or (episodes is not None and self.stats.episodes_recorded >= episodes):
@@ -179,7 +188,8 @@ class MasterAgent:
             for n, sample in enumerate(episode):
                 if stop.is_set():
                     return recorder.abort(last_mono, "master stopped")
-                if pace > 0:  # play simulated or recorded time back at `pace` × real time
+                # Play simulated or recorded time back at `pace` × real time; hardware is real time already.
+                if pace > 0 and sample.capture_wall_ns is None:
                     due = t0_real + (sample.capture_mono_ns - episode.start_mono_ns) / pace
                     delay_s = (due - time.monotonic_ns()) / 1e9
                     if delay_s > 0:

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from services.common.config import limits
+from services.master.rigs.hardware.settings import HardwareSettings
 
 
 @dataclass
@@ -31,3 +32,5 @@ class MasterSettings:
     end_repeat_s: float = field(default=2.0, metadata=limits(min=0.05, max=60.0))
     # Simulated and replayed rigs: play their capture clock at this multiple of real time (0: flat out).
     pace: float = field(default=1.0, metadata=limits(min=0.0, max=100.0))
+    # The hardware rig's devices (`[master.hardware]`, services/master/rigs/hardware/settings.py).
+    hardware: HardwareSettings = field(default_factory=HardwareSettings)

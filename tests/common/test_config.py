@@ -53,7 +53,8 @@ def test_no_file_means_defaults() -> None:
         ("[zenoh]\nconnect = 'tcp/127.0.0.1:7447'\n", "zenoh.connect"),
         ("[zenoh]\nmax_message_bytes = 10\n", "zenoh.max_message_bytes"),
         ("colour = 'red'\n", "colour"),
-        ("[ingest]\nworkers = 2\n", "[ingest]"),
+        ("[ingest]\nworkers = 2\n", "ingest.workers"),
+        ("[robot]\nbackend = 'twin'\n", "[robot]"),
     ],
 )
 def test_bad_values_are_rejected_with_the_key_named(tmp_path: Path, text: str, named: str) -> None:

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from services.common.errors import M2RError
-from services.master.rig import Rig
-from services.master.settings import MasterSettings
+
+if TYPE_CHECKING:  # at run time, settings imports this package's hardware settings: no cycle
+    from services.master.rig import Rig
+    from services.master.settings import MasterSettings
 
 
 def make_rig(settings: MasterSettings, args: argparse.Namespace) -> Rig:
