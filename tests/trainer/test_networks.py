@@ -1,0 +1,338 @@
+"""The paper's networks: shapes, losses, the MDN's likelihood, the local net's structure, foveation."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from services.common.errors import ConfigError
+from trainer import batch as K
+from trainer.networks import NETWORKS, build_network, network_record
+from trainer.networks.classifier import Classifier, ClassifierConfig
+from trainer.networks.force_net import ForceNet, ForceNetConfig, WrenchTransformerConfig, attention_rollout
+from trainer.networks.foveation import crop_origin_px, foveate, normalised_from_px
+from trainer.networks.gaze_mdn import GazeMDN, GazeMDNConfig
+from trainer.networks.global_action import GlobalAction, GlobalActionConfig
+from trainer.networks.local_action import LocalAction, LocalActionConfig, ResidualBlock
+from trainer.networks.no_gaze import NoGaze, NoGazeConfig
+from trainer.networks.spatial_softmax import SpatialSoftmax, SpatialSoftmaxConfig
+from trainer.policy_spec import ABLATIONS, SUBTASKS, subtask_spec
+from trainer.profiles import PROFILES, get_profile
+
+B = 3
+
+
+def fake_batch(global_size: int, fovea_size: int, window: int, b: int = B) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    return {
+        K.GLOBAL_VIEW: torch.rand(b, 2, 3, global_size, global_size, generator=g),
+        K.FOVEA: torch.rand(b, 2, 3, fovea_size, fovea_size, generator=g),
+        K.GAZE: torch.rand(b, 2, 2, generator=g) * 2 - 1,
+        K.STATE: torch.randn(b, 10, generator=g),
+        K.WRENCH: torch.randn(b, window, 12, generator=g),
+        K.ACTION: torch.randn(b, 7, generator=g),
+        K.PHASE: (torch.rand(b, generator=g) > 0.5).float(),
+    }
+
+
+# -- every network: shapes, loss, gradients, rebuild from JSON --------------------------------------------
+
+
+@pytest.mark.parametrize("kind", sorted(NETWORKS))
+def test_every_network_loss_is_finite_and_reaches_every_parameter(kind: str) -> None:
+    p = get_profile("smoke")
+    torch.manual_seed(0)
+    net = build_network(kind, p.network_config(kind, with_wrench=True))
+    loss, metrics = net.loss(fake_batch(p.global_size, p.fovea_size, p.wrench_window))
+    assert loss.shape == () and torch.isfinite(loss)
+    assert metrics and all(torch.isfinite(torch.as_tensor(v)) for v in metrics.values())
+    loss.backward()
+    missing = [n for n, q in net.named_parameters() if q.grad is None or not torch.isfinite(q.grad).all()]
+    assert not missing, f"{kind}: no gradient for {missing}"
+
+
+@pytest.mark.parametrize("kind", sorted(NETWORKS))
+def test_every_network_rebuilds_from_its_json_record(kind: str) -> None:
+    import json
+
+    p = get_profile("smoke")
+    net = build_network(kind, p.network_config(kind, with_wrench=True)).eval()
+    record = json.loads(json.dumps(network_record(net)))
+    twin = build_network(record["kind"], record["config"]).eval()
+    twin.load_state_dict(net.state_dict())
+    batch = fake_batch(p.global_size, p.fovea_size, p.wrench_window)
+    assert twin.config == net.config
+    assert torch.equal(net.loss(batch)[0], twin.loss(batch)[0])
+
+
+def test_unknown_config_keys_are_rejected() -> None:
+    with pytest.raises(ConfigError, match=r"unknown key 'global_action\.colour'"):
+        build_network("global_action", {"colour": "red"})
+    with pytest.raises(ConfigError, match="unknown network kind"):
+        build_network("gpt", {})
+
+
+def test_paper_sizes_forward_shapes() -> None:
+    p = PROFILES["paper"]
+    assert (p.global_size, p.fovea_size, p.epochs, p.lr, p.weight_decay) == (256, 128, 300, 3e-5, 0.01)
+    b = fake_batch(256, 128, p.wrench_window, b=1)
+    torch.manual_seed(0)
+    gaze = GazeMDN(p.network_config("gaze_mdn"))
+    assert gaze.predict(b[K.GLOBAL_VIEW]).shape == (1, 2, 2)
+    assert gaze(b[K.GLOBAL_VIEW]).event_shape == (4,) and gaze.config.components == 8
+    assert GlobalAction(p.network_config("global_action"))(b[K.FOVEA], b[K.STATE], b[K.GAZE]).shape == (1, 7)
+    assert LocalAction(p.network_config("local_action"))(b[K.FOVEA]).shape == (1, 7)
+    assert Classifier(p.network_config("classifier"))(b[K.FOVEA]).shape == (1,)
+    assert ForceNet(p.network_config("force_net"))(b[K.FOVEA], b[K.WRENCH]).shape == (1, 7)
+    assert NoGaze(p.network_config("no_gaze"))(b[K.GLOBAL_VIEW], b[K.STATE]).shape == (1, 7)
+
+
+def test_mlps_are_200_node_fcs_in_the_paper_profile() -> None:
+    p = PROFILES["paper"]
+    for kind in ("global_action", "local_action", "force_net", "no_gaze"):
+        net = build_network(kind, p.network_config(kind))
+        hidden = [m.out_features for m in net.head if isinstance(m, nn.Linear)][:-1]
+        assert hidden and set(hidden) == {200}, kind
+
+
+def test_global_action_cnn_is_conv_relu_maxpool_stride_2() -> None:
+    net = GlobalAction(GlobalActionConfig(fovea_size=32, conv_channels=(4, 8, 8)))
+    layers = list(net.cnn.net)
+    assert [type(m) for m in layers] == [nn.Conv2d, nn.ReLU, nn.MaxPool2d] * 3
+    assert all(m.stride == 2 and m.kernel_size == 2 for m in layers if isinstance(m, nn.MaxPool2d))
+    assert net.cnn.out_dim == 8 * 4 * 4
+
+
+# -- local-action net: 1 conv (3×3, 32) + ReLU, 9 residual blocks, a max-pool after every second ----------
+
+
+def test_local_action_has_nine_residual_blocks_and_a_pool_after_every_two() -> None:
+    net = LocalAction(LocalActionConfig())  # the paper's defaults
+    stem = list(net.stem)
+    assert isinstance(stem[0], nn.Conv2d) and isinstance(stem[1], nn.ReLU) and len(stem) == 2
+    assert stem[0].kernel_size == (3, 3) and stem[0].out_channels == 32 and stem[0].in_channels == 6
+    pattern = "".join(
+        "R" if isinstance(m, ResidualBlock) else "P" if isinstance(m, nn.MaxPool2d) else "?" for m in net.body
+    )
+    assert pattern == "RRPRRPRRPRRPR"
+    assert sum(isinstance(m, ResidualBlock) for m in net.modules()) == 9
+    assert all(m.stride == 2 for m in net.body if isinstance(m, nn.MaxPool2d))
+    assert all(
+        b.conv1.in_channels == b.conv2.out_channels == 32 for b in net.body if isinstance(b, ResidualBlock)
+    )
+
+
+def test_residual_block_adds_its_input() -> None:
+    block = ResidualBlock(4, 3)
+    for conv in (block.conv1, block.conv2):
+        nn.init.zeros_(conv.weight)
+        nn.init.zeros_(conv.bias)
+    x = torch.randn(2, 4, 8, 8)
+    assert torch.equal(block(x), torch.relu(x))
+
+
+def test_local_action_rejects_a_fovea_the_pools_cannot_halve() -> None:
+    with pytest.raises(ConfigError, match="divisible"):
+        LocalActionConfig(fovea_size=24)
+
+
+# -- gaze MDN ------------------------------------------------------------------------------------------------
+
+
+def log_normal_diag(x: list[float], mu: list[float], sd: list[float]) -> float:
+    return sum(
+        -0.5 * math.log(2 * math.pi) - math.log(s) - 0.5 * ((a - m) / s) ** 2
+        for a, m, s in zip(x, mu, sd, strict=True)
+    )
+
+
+def test_mixture_log_prob_equals_hand_computed_log_sum_exp() -> None:
+    """Known weights, means and diagonal scales: -log Σ_i p_i N(g; μ_i, Σ_i) by hand (the paper's Eq. 4)."""
+    weights = [0.5, 0.3, 0.2]
+    means = [[0.0, 0.0, 0.1, 0.0], [0.5, -0.5, 0.4, -0.5], [-0.3, 0.2, -0.4, 0.2]]
+    sds = [[0.1, 0.2, 0.1, 0.2], [0.3, 0.3, 0.3, 0.3], [0.05, 0.1, 0.2, 0.4]]
+    g = [0.1, -0.1, 0.15, 0.05]
+    terms = [math.log(w) + log_normal_diag(g, m, s) for w, m, s in zip(weights, means, sds, strict=True)]
+    top = max(terms)
+    expected_nll = -(top + math.log(sum(math.exp(t - top) for t in terms)))
+
+    logits = torch.log(torch.tensor([weights]))
+    scale_tril = torch.diag_embed(torch.tensor([sds]))
+    mix = GazeMDN.mixture(logits, torch.tensor([means]), scale_tril)
+    assert -mix.log_prob(torch.tensor([g])).item() == pytest.approx(expected_nll, rel=1e-5)
+
+
+def test_mdn_nll_equals_log_sum_exp_of_its_full_covariance_gaussians() -> None:
+    torch.manual_seed(0)
+    cfg = GazeMDNConfig(
+        image_size=32, conv_channels=(4, 4, 4, 4, 4), conv_strides=(2, 1, 1, 1, 1), mlp_hidden=16
+    )
+    net = GazeMDN(cfg)
+    batch = fake_batch(32, 16, 8)
+    logits, means, tril = net.params(batch[K.GLOBAL_VIEW])
+    assert logits.shape == (B, 8) and means.shape == (B, 8, 4) and tril.shape == (B, 8, 4, 4)
+    assert torch.equal(tril, torch.tril(tril)) and (torch.diagonal(tril, dim1=-2, dim2=-1) > 0).all()
+    g = batch[K.GAZE].flatten(1).double()  # (B, 4)
+    cov = (tril @ tril.transpose(-1, -2)).double()  # (B, K, 4, 4)
+    diff = g[:, None, :] - means.double()  # (B, K, 4)
+    maha = torch.einsum("bki,bkij,bkj->bk", diff, torch.linalg.inv(cov), diff)
+    log_n = -0.5 * (4 * math.log(2 * math.pi) + torch.logdet(cov) + maha)
+    expected = -torch.logsumexp(torch.log_softmax(logits.double(), -1) + log_n, dim=-1)
+    assert torch.allclose(net.nll(batch).double(), expected, rtol=1e-4, atol=1e-4)
+    loss, metrics = net.loss(batch)
+    assert loss.item() == pytest.approx(expected.mean().item(), rel=1e-4)
+    assert set(metrics) == {"nll"}
+
+
+def test_mdn_predict_is_the_most_weighted_components_mean() -> None:
+    torch.manual_seed(0)
+    net = GazeMDN(
+        GazeMDNConfig(image_size=32, conv_channels=(4,) * 5, conv_strides=(2, 1, 1, 1, 1), mlp_hidden=16)
+    )
+    view = fake_batch(32, 16, 8)[K.GLOBAL_VIEW]
+    logits, means, _ = net.params(view)
+    best = logits.argmax(-1)
+    expected = means[torch.arange(B), best].reshape(B, 2, 2).clamp(-1, 1)
+    assert torch.allclose(net.predict(view), expected)
+
+
+# -- spatial softmax and foveation -------------------------------------------------------------------------
+
+
+def test_spatial_softmax_finds_a_peak_at_its_pixel_centre() -> None:
+    ss = SpatialSoftmax(SpatialSoftmaxConfig(height=8, width=16, initial_temperature=0.01))
+    features = torch.zeros(1, 2, 8, 16)
+    features[0, 0, 2, 5] = 1.0  # row 2, column 5
+    features[0, 1, 7, 0] = 1.0
+    kp = ss(features)
+    assert kp.shape == (1, 2, 2)
+    assert kp[0, 0].tolist() == pytest.approx([(2 * 5 + 1) / 16 - 1, (2 * 2 + 1) / 8 - 1], abs=1e-3)
+    assert kp[0, 1].tolist() == pytest.approx([1 / 16 - 1, 15 / 8 - 1], abs=1e-3)
+
+
+def test_fovea_is_centred_on_the_gaze_and_the_marker_lands_in_its_centre() -> None:
+    view = torch.zeros(2, 2, 3, 64, 64)
+    # sample 0: markers at (x=40, y=20) left and (x=30, y=20) right; sample 1: one marker at (10, 50)
+    view[0, 0, :, 20, 40] = 1.0
+    view[0, 1, :, 20, 30] = 1.0
+    view[1, :, 1, 50, 10] = 1.0
+    centre_px = torch.tensor([[[40.5, 20.5], [30.5, 20.5]], [[10.5, 50.5], [10.5, 50.5]]])
+    gaze = normalised_from_px(centre_px, 64)
+    fovea = foveate(view, gaze, 16)
+    assert fovea.shape == (2, 2, 3, 16, 16)
+    # crop origin = floor(gaze) - 8 → the gazed-at pixel sits at index 8 of the crop (the centre of 16 px)
+    assert fovea[0, 0, :, 8, 8].tolist() == [1.0, 1.0, 1.0] and fovea[0, 0].sum() == 3
+    assert fovea[0, 1, :, 8, 8].tolist() == [1.0, 1.0, 1.0] and fovea[0, 1].sum() == 3
+    assert fovea[1, 0, 1, 8, 8] == 1.0 and fovea[1, 1, 1, 8, 8] == 1.0
+
+
+def test_fovea_is_the_global_views_pixels_exactly() -> None:
+    view = torch.rand(1, 2, 3, 32, 32)
+    gaze = normalised_from_px(torch.tensor([[[12.0, 20.0], [16.9, 16.2]]]), 32)
+    fovea = foveate(view, gaze, 16)
+    assert torch.equal(fovea[0, 0], view[0, 0, :, 12:28, 4:20])  # origin (x0, y0) = (4, 12)
+    assert torch.equal(fovea[0, 1], view[0, 1, :, 8:24, 8:24])
+
+
+def test_fovea_clamps_at_the_borders() -> None:
+    view = torch.arange(64 * 64, dtype=torch.float32).reshape(1, 1, 1, 64, 64).expand(1, 2, 1, 64, 64)
+    gaze = torch.tensor([[[-1.0, -1.0], [1.0, 1.0]]])  # top-left corner, bottom-right corner
+    assert crop_origin_px(gaze, (64, 64), 16).tolist() == [[[0, 0], [48, 48]]]
+    fovea = foveate(view, gaze, 16)
+    assert torch.equal(fovea[0, 0, 0], view[0, 0, 0, :16, :16])
+    assert torch.equal(fovea[0, 1, 0], view[0, 1, 0, 48:, 48:])
+    far = foveate(view, torch.tensor([[[5.0, -7.0], [0.0, 0.0]]]), 16)  # way outside: still a valid crop
+    assert torch.equal(far[0, 0, 0], view[0, 0, 0, :16, 48:])
+
+
+def test_foveate_keeps_uint8_views() -> None:
+    view = torch.randint(0, 255, (1, 2, 3, 32, 32), dtype=torch.uint8)
+    assert foveate(view, torch.zeros(1, 2, 2), 16).dtype == torch.uint8
+
+
+# -- force net --------------------------------------------------------------------------------
+
+
+def test_force_net_attention_maps_and_rollout() -> None:
+    torch.manual_seed(0)
+    tcfg = WrenchTransformerConfig(window=8, d_model=16, heads=2, layers=3, ff_dim=32)
+    net = ForceNet(ForceNetConfig(fovea_size=16, conv_channels=(4,), transformer=tcfg, mlp_hidden=16))
+    wrench = torch.randn(B, 8, 12)
+    maps = net.attention_maps(wrench)
+    assert len(maps) == 3 and all(m.shape == (B, 2, 12, 12) for m in maps)
+    assert all(torch.allclose(m.sum(-1), torch.ones(B, 2, 12)) for m in maps)
+    rollout = net.attention_rollout(wrench)
+    assert rollout.shape == (B, 12, 12) and (rollout >= 0).all()
+    assert torch.allclose(rollout.sum(-1), torch.ones(B, 12), atol=1e-5)
+    # attention that only looks at itself rolls out to the identity
+    eye = torch.eye(12).expand(B, 2, 12, 12)
+    assert torch.allclose(attention_rollout([eye, eye]), torch.eye(12).expand(B, 12, 12))
+
+
+def test_force_net_uses_the_wrench() -> None:
+    torch.manual_seed(0)
+    p = get_profile("smoke")
+    net = ForceNet(p.network_config("force_net")).eval()
+    b = fake_batch(p.global_size, p.fovea_size, p.wrench_window)
+    other = b[K.WRENCH] + 1.0
+    assert not torch.allclose(net(b[K.FOVEA], b[K.WRENCH]), net(b[K.FOVEA], other))
+    with pytest.raises(ValueError, match="wrench"):
+        net(b[K.FOVEA], b[K.WRENCH][:, :-1])
+
+
+def test_no_gaze_with_force_needs_the_wrench() -> None:
+    p = get_profile("smoke")
+    net = NoGaze(p.network_config("no_gaze", with_wrench=True))
+    b = fake_batch(p.global_size, p.fovea_size, p.wrench_window)
+    assert net(b[K.GLOBAL_VIEW], b[K.STATE], b[K.WRENCH]).shape == (B, 7)
+    with pytest.raises(ValueError, match="wrench"):
+        net(b[K.GLOBAL_VIEW], b[K.STATE])
+    plain = NoGaze(NoGazeConfig(image_size=32, conv_channels=(4,) * 5, mlp_hidden=16))
+    assert plain.transformer is None and len(plain.encoder.convs) == 10  # five conv + ReLU pairs
+
+
+def test_classifier_accuracy_metric() -> None:
+    net = Classifier(ClassifierConfig(fovea_size=16, conv_channels=(4,), mlp_hidden=8))
+    b = fake_batch(32, 16, 8)
+    _, metrics = net.loss(b)
+    assert 0.0 <= float(metrics["accuracy"]) <= 1.0
+
+
+# -- policy spec and profiles ----------------------------------------------------------------------
+
+
+def test_policy_spec_table() -> None:
+    routes = {(s, a): subtask_spec(s, a).route for s in SUBTASKS for a in ABLATIONS}
+    assert routes[("GraspBottle", "none")] == "global"
+    assert routes[("GraspCap", "none")] == "dual"
+    assert routes[("Rotate", "none")] == "force"
+    assert routes[("Rotate", "no-force")] == "global"
+    assert routes[("GraspCap", "no-da")] == "global" and routes[("Rotate", "no-da")] == "force"
+    assert {routes[(s, "no-gaze")] for s in SUBTASKS} == {"no_gaze"}
+    cap = subtask_spec("GraspCap")
+    assert set(cap.roles) == {"gaze", "classifier", "global", "local"}
+    assert (cap.training_steps("global"), cap.training_steps("local"), cap.training_steps("gaze")) == (
+        "global",
+        "local",
+        "all",
+    )
+    assert subtask_spec("GraspBottle").arm == "right" and subtask_spec("Rotate").arm == "left"
+    assert (
+        subtask_spec("Rotate", "no-gaze").uses_wrench and not subtask_spec("Rotate", "no-force").uses_wrench
+    )
+    with pytest.raises(ConfigError):
+        subtask_spec("Pour")
+
+
+@pytest.mark.parametrize("name", sorted(PROFILES))
+def test_every_profile_builds_every_subtask(name: str) -> None:
+    p = get_profile(name)
+    assert p.fovea_size * 2 == p.global_size
+    for ablation in ABLATIONS:
+        for subtask in SUBTASKS:
+            nets = subtask_spec(subtask, ablation).build(p)
+            assert set(nets) == set(subtask_spec(subtask, ablation).roles)
+    assert get_profile(name, epochs=1).epochs == 1

@@ -1,0 +1,160 @@
+"""The force-feedback network (paper, Sec. "Transformer-based force-feedback network"; Fig. 5c), used for
+Rotate. A Transformer encoder (self-attention, Vaswani et al. 2017) over the dual-arm F/T window, plus the
+global-action net's CNN on the stereo fovea, concatenated → MLP of 200-node FCs → Δ of the 7-D state.
+
+Tokens are the 12 F/T channels (left fx..tz, right fx..tz: trainer.batch.WRENCH_CHANNELS), each token the
+linear embedding of that channel's T-sample window plus a learned channel embedding. Attention then runs
+between channels, which is what the paper attends over ("useful F/T information from both arms"), and
+the 12×12 maps and their rollout (Abnar & Zuidema 2020) say which arm and axis the action draws on.
+
+    force_net(fovea (B, E, 3, F, F), wrench (B, T, 12)) → action (B, 7)
+    attention_maps(wrench) → [(B, heads, 12, 12)] per layer;  attention_rollout(wrench) → (B, 12, 12)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from services.common.errors import ConfigError
+from trainer import batch as K
+from trainer.networks.layers import ConvPoolEncoder, mlp, stack_eyes
+
+
+@dataclass
+class WrenchTransformerConfig:
+    channels: int = len(K.WRENCH_CHANNELS)  # tokens
+    window: int = 32  # F/T samples per channel (T)
+    d_model: int = 64
+    heads: int = 4
+    layers: int = 2
+    ff_dim: int = 128
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.d_model % self.heads:
+            raise ConfigError(f"d_model {self.d_model} is not divisible by heads {self.heads}")
+
+    @property
+    def out_dim(self) -> int:
+        return self.channels * self.d_model
+
+
+@dataclass
+class ForceNetConfig:
+    fovea_size: int = 128
+    eyes: int = 2
+    conv_channels: tuple[int, ...] = (32, 64, 128, 128, 256)  # the global-action net's CNN
+    kernel_size: int = 3
+    transformer: WrenchTransformerConfig = field(default_factory=WrenchTransformerConfig)
+    mlp_hidden: int = 200
+    mlp_layers: int = 3
+    action_dim: int = K.ACTION_DIM
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm Transformer encoder layer that can return its attention. (B, N, d) → (B, N, d)."""
+
+    def __init__(self, cfg: WrenchTransformerConfig) -> None:
+        super().__init__()
+        self.ln1 = nn.LayerNorm(cfg.d_model)
+        self.attn = nn.MultiheadAttention(cfg.d_model, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.ln2 = nn.LayerNorm(cfg.d_model)
+        self.ff = nn.Sequential(
+            nn.Linear(cfg.d_model, cfg.ff_dim),
+            nn.GELU(),
+            nn.Linear(cfg.ff_dim, cfg.d_model),
+            nn.Dropout(cfg.dropout),
+        )
+
+    def forward(
+        self, x: torch.Tensor, need_weights: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        h = self.ln1(x)
+        a, weights = self.attn(h, h, h, need_weights=need_weights, average_attn_weights=False)
+        x = x + a
+        return x + self.ff(self.ln2(x)), weights  # weights: (B, heads, N, N) or None
+
+
+class WrenchTransformer(nn.Module):
+    """(B, T, 12) F/T window → (B, 12·d_model) features, tokens = channels."""
+
+    def __init__(self, cfg: WrenchTransformerConfig) -> None:
+        super().__init__()
+        self.config = cfg
+        self.embed = nn.Linear(cfg.window, cfg.d_model)
+        self.channel_embedding = nn.Parameter(torch.zeros(cfg.channels, cfg.d_model))
+        nn.init.normal_(self.channel_embedding, std=0.02)
+        self.blocks = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.layers))
+        self.ln = nn.LayerNorm(cfg.d_model)
+
+    def _tokens(self, wrench: torch.Tensor) -> torch.Tensor:
+        b, t, c = wrench.shape
+        if (t, c) != (self.config.window, self.config.channels):
+            raise ValueError(
+                f"expected wrench (B, {self.config.window}, {self.config.channels}), got {(b, t, c)}"
+            )
+        return self.embed(wrench.transpose(1, 2)) + self.channel_embedding  # (B, 12, T) → (B, 12, d)
+
+    def forward(self, wrench: torch.Tensor) -> torch.Tensor:
+        x = self._tokens(wrench)
+        for block in self.blocks:
+            x, _ = block(x)
+        return self.ln(x).flatten(1)  # (B, 12, d) → (B, 12·d)
+
+    def attention_maps(self, wrench: torch.Tensor) -> list[torch.Tensor]:
+        """Per layer, (B, heads, 12, 12): row i = how token i attends over the channels."""
+        x, maps = self._tokens(wrench), []
+        for block in self.blocks:
+            x, weights = block(x, need_weights=True)
+            maps.append(weights)
+        return maps
+
+
+def attention_rollout(maps: list[torch.Tensor], residual_weight: float = 0.5) -> torch.Tensor:
+    """Abnar & Zuidema's rollout: per layer average the heads, mix in the residual path as
+    A' = (1 - w)·A + w·I, renormalise rows, and multiply through the layers.
+    [(B, H, N, N)] → (B, N, N); row i = how much output token i draws on each input channel, rows sum to 1."""
+    if not maps:
+        raise ValueError("attention rollout needs at least one layer's attention")
+    b, _, n, _ = maps[0].shape
+    eye = torch.eye(n, device=maps[0].device, dtype=maps[0].dtype).expand(b, n, n)
+    rollout = eye
+    for a in maps:
+        a = (1 - residual_weight) * a.mean(1) + residual_weight * eye  # (B, N, N)
+        a = a / a.sum(-1, keepdim=True)
+        rollout = a @ rollout
+    return rollout
+
+
+class ForceNet(nn.Module):
+    kind = "force_net"
+
+    def __init__(self, config: ForceNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.cnn = ConvPoolEncoder(
+            3 * config.eyes, config.conv_channels, config.kernel_size, config.fovea_size
+        )
+        self.transformer = WrenchTransformer(config.transformer)
+        in_dim = self.cnn.out_dim + config.transformer.out_dim
+        self.head = mlp(in_dim, config.mlp_hidden, config.mlp_layers, config.action_dim)
+
+    def forward(self, fovea: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
+        features = torch.cat([self.cnn(stack_eyes(fovea)), self.transformer(wrench)], dim=-1)
+        return self.head(features)  # (B, action_dim)
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        mse = F.mse_loss(self(batch[K.FOVEA], batch[K.WRENCH]), batch[K.ACTION])
+        return mse, {"mse": mse.detach()}
+
+    @torch.no_grad()
+    def attention_maps(self, wrench: torch.Tensor) -> list[torch.Tensor]:
+        return self.transformer.attention_maps(wrench)
+
+    @torch.no_grad()
+    def attention_rollout(self, wrench: torch.Tensor, residual_weight: float = 0.5) -> torch.Tensor:
+        return attention_rollout(self.attention_maps(wrench), residual_weight)

@@ -1,0 +1,113 @@
+"""The gaze predictor: a mixture density network over where the human looks in the stereo global view.
+
+5 × (conv + ReLU) → SpatialSoftmax → MLP → an 8-component Gaussian mixture (paper, Sec. "Gaze-based visual
+attention"; Bishop 1994), fitted by the negative log-likelihood of the recorded gaze (the paper's Eq. 4).
+
+Stereo choice: ONE mixture over the joint 4-D gaze (x_left, y_left, x_right, y_right), each component a
+full-covariance Gaussian (MultivariateNormal with a Cholesky factor). Both eyes fixate the same 3-D point,
+so the two 2-D gazes are strongly coupled (y nearly equal, x apart by the disparity); a joint component is
+"one fixation target" and can never pair the left eye's bottle with the right eye's cap, which two
+independent per-eye mixtures could. Gaze is in normalised image coordinates (trainer.batch).
+
+    gaze_mdn(global_view (B, E, 3, S, S)) → MixtureSameFamily with event shape (2E,)
+    nll(batch) → (B,);  predict(global_view) → (B, E, 2), the mean of the most-weighted component
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import distributions as D
+from torch import nn
+
+from services.common.errors import ConfigError
+from trainer import batch as K
+from trainer.networks.layers import mlp, stack_eyes
+from trainer.networks.spatial_softmax import KeypointEncoder, KeypointEncoderConfig
+
+
+@dataclass
+class GazeMDNConfig:
+    image_size: int = 256  # global view side, px
+    eyes: int = 2
+    conv_channels: tuple[int, ...] = (32, 32, 64, 64, 64)  # five conv + ReLU layers
+    conv_strides: tuple[int, ...] = (2, 1, 2, 1, 1)
+    kernel_size: int = 3
+    mlp_hidden: int = 200
+    mlp_layers: int = 2  # hidden FC layers
+    components: int = 8
+    min_std: float = 1e-2  # floor of each component's per-axis scale, normalised units (~1.3 px at 256)
+
+    def __post_init__(self) -> None:
+        if self.components < 1 or self.eyes < 1 or self.min_std <= 0:
+            raise ConfigError(f"bad gaze MDN config: {self}")
+
+    @property
+    def event_dim(self) -> int:
+        return 2 * self.eyes
+
+
+class GazeMDN(nn.Module):
+    kind = "gaze_mdn"
+
+    def __init__(self, config: GazeMDNConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = KeypointEncoder(
+            KeypointEncoderConfig(
+                in_channels=3 * config.eyes,
+                image_size=config.image_size,
+                conv_channels=config.conv_channels,
+                conv_strides=config.conv_strides,
+                kernel_size=config.kernel_size,
+            )
+        )
+        d, k = config.event_dim, config.components
+        self._n_offdiag = d * (d - 1) // 2
+        out = k * (1 + d + d + self._n_offdiag)  # logits, means, diagonal, strictly-lower entries
+        self.head = mlp(self.encoder.out_dim, config.mlp_hidden, config.mlp_layers, out)
+        tril = torch.tril_indices(d, d, offset=-1)
+        self.register_buffer("_tril_rows", tril[0], persistent=False)
+        self.register_buffer("_tril_cols", tril[1], persistent=False)
+
+    def params(self, global_view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, E, 3, S, S) → logits (B, K), means (B, K, D), scale_tril (B, K, D, D)."""
+        cfg = self.config
+        b, d, k = global_view.shape[0], cfg.event_dim, cfg.components
+        raw = self.head(self.encoder(stack_eyes(global_view)))  # (B, K·(1 + 2D + D(D-1)/2))
+        logits, means, diag, offdiag = raw.split([k, k * d, k * d, k * self._n_offdiag], dim=-1)
+        means = means.reshape(b, k, d)
+        scale = torch.diag_embed(F.softplus(diag.reshape(b, k, d)) + cfg.min_std)  # (B, K, D, D)
+        lower = torch.zeros_like(scale)
+        lower[..., self._tril_rows, self._tril_cols] = offdiag.reshape(b, k, self._n_offdiag)
+        return logits, means, scale + lower
+
+    @staticmethod
+    def mixture(logits: torch.Tensor, means: torch.Tensor, scale_tril: torch.Tensor) -> D.MixtureSameFamily:
+        """The GMM p(g) = Σ_i softmax(logits)_i · N(g; means_i, L_i L_iᵀ)."""
+        return D.MixtureSameFamily(
+            D.Categorical(logits=logits), D.MultivariateNormal(means, scale_tril=scale_tril)
+        )
+
+    def forward(self, global_view: torch.Tensor) -> D.MixtureSameFamily:
+        return self.mixture(*self.params(global_view))
+
+    def nll(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """-log p(gaze | global view) per sample, (B,)."""
+        gaze = batch[K.GAZE].flatten(1)  # (B, E, 2) → (B, 2E): x_l, y_l, x_r, y_r
+        return -self(batch[K.GLOBAL_VIEW]).log_prob(gaze)
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        nll = self.nll(batch).mean()
+        return nll, {"nll": nll.detach()}
+
+    @torch.no_grad()
+    def predict(self, global_view: torch.Tensor) -> torch.Tensor:
+        """(B, E, 3, S, S) → (B, E, 2): the mean of each sample's most-weighted component (a fast stand-in
+        for the mixture's mode), in normalised image coordinates, clamped to the image."""
+        logits, means, _ = self.params(global_view)
+        best = logits.argmax(-1)  # (B,)
+        g = means[torch.arange(means.shape[0], device=means.device), best]  # (B, D)
+        return g.reshape(g.shape[0], self.config.eyes, 2).clamp(-1.0, 1.0)

@@ -1,0 +1,123 @@
+"""Running a policy version: raw observations in, a raw 7-D action (Δ state of the acting arm) out.
+
+Per subtask the route recorded in the version's config.json (from trainer.policy_spec) decides the chain:
+
+    global   gaze MDN → fovea → global-action net(fovea, state, gaze)
+    dual     gaze MDN → fovea → classifier: local → local-action net(fovea), global → global-action net
+    force    gaze MDN → fovea → force net(fovea, F/T window)
+    no_gaze  no-gaze net(global view, state[, F/T window])
+
+    policy_config(specs, profile) → the "subtasks"/"image" part of config.json (trainer side)
+    Policy(model_version).act(subtask, global_view, state7, wrench) → Action (robot side)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.common.errors import ConfigError
+from services.kinematics.state import encode10
+from trainer import batch as K
+from trainer.networks.foveation import foveate
+from trainer.normalization import Normalization
+from trainer.policy_spec import SubtaskSpec
+from trainer.profiles import Profile
+
+LOCAL_THRESHOLD = 0.5  # classifier probability above which the local-action net acts
+
+
+def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
+    """What a Policy needs besides the networks: routing per subtask, image sizes, F/T window."""
+    return {
+        "subtasks": {
+            s.subtask: {
+                "route": s.route,
+                "ablation": s.ablation,
+                "arm": s.arm,
+                "uses_wrench": s.uses_wrench,
+                "networks": {role: s.network_name(role) for role in s.roles},
+            }
+            for s in specs
+        },
+        "image": {"global_size": profile.global_size, "fovea_size": profile.fovea_size},
+        "wrench_window": profile.wrench_window,
+        "profile": profile.name,
+    }
+
+
+@dataclass
+class Action:
+    action7: np.ndarray  # (7,) Δ of [x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad, gripper_m]
+    route: str  # the net that acted: "global", "local", "force" or "no_gaze"
+    gaze: np.ndarray | None  # (E, 2) predicted gaze, normalised image coordinates
+    p_local: float | None  # the classifier's probability of "local" (dual route only)
+
+
+class Policy:
+    """A loaded version (trainer.registry.store.ModelVersion) ready to act; CPU by default."""
+
+    def __init__(self, model_version, device: str | torch.device = "cpu") -> None:
+        config = model_version.config
+        if "subtasks" not in config:
+            raise ConfigError(f"{model_version.path}: config.json has no subtask routing")
+        self.version = model_version.version
+        self.subtasks: dict[str, dict[str, Any]] = config["subtasks"]
+        self.global_size = int(config["image"]["global_size"])
+        self.fovea_size = int(config["image"]["fovea_size"])
+        self.device = torch.device(device)
+        self.nets = {n: m.to(self.device) for n, m in model_version.build_all().items()}
+        self.norm = Normalization.from_dict(model_version.normalization)
+
+    def _net(self, subtask: str, role: str) -> torch.nn.Module:
+        return self.nets[self.subtasks[subtask]["networks"][role]]
+
+    @torch.no_grad()
+    def act(
+        self,
+        subtask: str,
+        global_view: torch.Tensor,
+        state7: np.ndarray,
+        wrench: np.ndarray | None = None,
+    ) -> Action:
+        """One step. global_view (E, 3, G, G) float in [0, 1]; state7 (7,) raw; wrench (T, 12) raw."""
+        if subtask not in self.subtasks:
+            raise ConfigError(
+                f"version {self.version} has no policy for {subtask!r}; has {', '.join(self.subtasks)}"
+            )
+        spec = self.subtasks[subtask]
+        g = self.global_size
+        view = global_view.to(self.device, torch.float32)[None]  # (1, E, 3, G, G)
+        if view.shape[-2:] != (g, g):
+            raise ValueError(f"global view must be {g}×{g} px for this version, got {tuple(view.shape[-2:])}")
+        state = self.norm.normalize(K.STATE, torch.as_tensor(encode10(state7), dtype=torch.float32)[None])
+        state = state.to(self.device)
+        ft = None
+        if spec["uses_wrench"]:
+            if wrench is None:
+                raise ValueError(f"{subtask} needs the F/T window")
+            ft = self.norm.normalize(K.WRENCH, torch.as_tensor(wrench, dtype=torch.float32)[None]).to(
+                self.device
+            )
+        route, gaze, p_local = spec["route"], None, None
+        if route == "no_gaze":
+            out = self._net(subtask, "no_gaze")(view, state, ft)
+        else:
+            gaze = self._net(subtask, "gaze").predict(view)  # (1, E, 2)
+            fovea = foveate(view, gaze, self.fovea_size)  # (1, E, 3, F, F)
+            if route == "dual":
+                p_local = torch.sigmoid(self._net(subtask, "classifier")(fovea)).item()
+                route = "local" if p_local > LOCAL_THRESHOLD else "global"
+            if route == "force":
+                out = self._net(subtask, "force")(fovea, ft)
+            elif route == "local":
+                out = self._net(subtask, "local")(fovea)
+            elif route == "global":
+                out = self._net(subtask, "global")(fovea, state, gaze)
+            else:
+                raise ConfigError(f"version {self.version}: unknown route {route!r} for {subtask}")
+        action = self.norm.denormalize(K.ACTION, out.cpu())[0].numpy().astype(np.float64)
+        return Action(action, route, None if gaze is None else gaze[0].cpu().numpy(), p_local)

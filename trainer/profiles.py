@@ -1,0 +1,168 @@
+"""Training profiles: image sizes, network widths and optimiser settings, one named set each.
+
+    paper  the paper's setup (256² global view, 128² fovea, 300 epochs, RAdam lr 3e-5, weight decay 0.01);
+           for GPUs. The paper gives no batch size; 64 per process is ours.
+    cpu    64² global / 32² fovea, narrower CNNs, 20 epochs, for a full policy (all subtasks) in under an
+           hour on 2 CPU cores for ~2·10⁴ steps (one-thread training rates measured on the loaded shared
+           machine: gaze MDN 550-750, global 600-1300, local 260-400, force 900-1400, classifier
+           2000-4000 samples/s: ~25 min). lr 1e-3: at the paper's 3e-5 twenty epochs barely learn.
+    smoke  32² / 16², tiny widths, 2 epochs: the whole pipeline in about a minute, for tests.
+
+The fovea is always half the global view (the paper's 128/256), so a gaze in normalised coordinates means
+the same crop in every profile. `network_config(kind)` turns a profile into a network's config dataclass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from services.common.errors import ConfigError
+from trainer.networks.classifier import ClassifierConfig
+from trainer.networks.force_net import ForceNetConfig, WrenchTransformerConfig
+from trainer.networks.gaze_mdn import GazeMDNConfig
+from trainer.networks.global_action import GlobalActionConfig
+from trainer.networks.local_action import LocalActionConfig
+from trainer.networks.no_gaze import NoGazeConfig
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    global_size: int  # px, square
+    fovea_size: int  # px, square
+    epochs: int
+    lr: float
+    weight_decay: float
+    batch_size: int  # per process
+    gaze_channels: tuple[int, ...]  # the gaze MDN's (and no-gaze baseline's) five convs
+    gaze_strides: tuple[int, ...]
+    action_channels: tuple[int, ...]  # the global-action CNN (also the force net's)
+    classifier_channels: tuple[int, ...]
+    local_channels: int
+    mlp_hidden: int
+    wrench_window: int  # F/T samples per window
+    transformer_d_model: int
+    transformer_heads: int
+    transformer_layers: int
+    transformer_ff_dim: int
+    gaze_components: int = 8
+    val_fraction: float = 0.1  # by episode (paper: 90/10)
+
+    def network_config(self, kind: str, *, with_wrench: bool = False):
+        """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate)."""
+        if kind == "gaze_mdn":
+            return GazeMDNConfig(
+                image_size=self.global_size,
+                conv_channels=self.gaze_channels,
+                conv_strides=self.gaze_strides,
+                mlp_hidden=self.mlp_hidden,
+                components=self.gaze_components,
+            )
+        if kind == "global_action":
+            return GlobalActionConfig(
+                fovea_size=self.fovea_size, conv_channels=self.action_channels, mlp_hidden=self.mlp_hidden
+            )
+        if kind == "local_action":
+            return LocalActionConfig(
+                fovea_size=self.fovea_size, channels=self.local_channels, mlp_hidden=self.mlp_hidden
+            )
+        if kind == "classifier":
+            return ClassifierConfig(
+                fovea_size=self.fovea_size, conv_channels=self.classifier_channels, mlp_hidden=self.mlp_hidden
+            )
+        if kind == "force_net":
+            return ForceNetConfig(
+                fovea_size=self.fovea_size,
+                conv_channels=self.action_channels,
+                transformer=self.transformer_config(),
+                mlp_hidden=self.mlp_hidden,
+            )
+        if kind == "no_gaze":
+            return NoGazeConfig(
+                image_size=self.global_size,
+                conv_channels=self.gaze_channels,
+                conv_strides=self.gaze_strides,
+                force=self.transformer_config() if with_wrench else None,
+                mlp_hidden=self.mlp_hidden,
+            )
+        raise ConfigError(f"unknown network kind {kind!r}")
+
+    def transformer_config(self) -> WrenchTransformerConfig:
+        return WrenchTransformerConfig(
+            window=self.wrench_window,
+            d_model=self.transformer_d_model,
+            heads=self.transformer_heads,
+            layers=self.transformer_layers,
+            ff_dim=self.transformer_ff_dim,
+        )
+
+
+PROFILES: dict[str, Profile] = {
+    "paper": Profile(
+        name="paper",
+        global_size=256,
+        fovea_size=128,
+        epochs=300,
+        lr=3e-5,
+        weight_decay=0.01,
+        batch_size=64,
+        gaze_channels=(32, 32, 64, 64, 64),
+        gaze_strides=(2, 1, 2, 1, 1),  # SpatialSoftmax over 64×64
+        action_channels=(32, 64, 128, 128, 256),  # 128 → 4×4×256
+        classifier_channels=(16, 32, 64, 64),
+        local_channels=32,
+        mlp_hidden=200,
+        wrench_window=32,
+        transformer_d_model=64,
+        transformer_heads=4,
+        transformer_layers=2,
+        transformer_ff_dim=128,
+    ),
+    "cpu": Profile(
+        name="cpu",
+        global_size=64,
+        fovea_size=32,
+        epochs=20,
+        lr=1e-3,
+        weight_decay=0.01,
+        batch_size=32,
+        gaze_channels=(16, 16, 32, 32, 32),
+        gaze_strides=(2, 2, 1, 1, 1),  # SpatialSoftmax over 16×16
+        action_channels=(16, 32, 32, 64),  # 32 → 2×2×64
+        classifier_channels=(8, 16, 32),
+        local_channels=16,
+        mlp_hidden=200,
+        wrench_window=16,
+        transformer_d_model=32,
+        transformer_heads=4,
+        transformer_layers=2,
+        transformer_ff_dim=64,
+    ),
+    "smoke": Profile(
+        name="smoke",
+        global_size=32,
+        fovea_size=16,
+        epochs=2,
+        lr=1e-3,
+        weight_decay=0.01,
+        batch_size=16,
+        gaze_channels=(4, 4, 8, 8, 8),
+        gaze_strides=(2, 1, 1, 1, 1),
+        action_channels=(4, 8),
+        classifier_channels=(4, 8),
+        local_channels=4,
+        mlp_hidden=32,
+        wrench_window=8,
+        transformer_d_model=16,
+        transformer_heads=2,
+        transformer_layers=1,
+        transformer_ff_dim=32,
+    ),
+}
+
+
+def get_profile(name: str, **overrides) -> Profile:
+    """The named profile, with fields replaced by `overrides` (e.g. epochs=5)."""
+    if name not in PROFILES:
+        raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    return replace(PROFILES[name], **overrides) if overrides else PROFILES[name]
