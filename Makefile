@@ -30,8 +30,9 @@ $(GENERATED): $(PROTOS) $(INSTALLED)
 
 proto: $(GENERATED)
 
+# The embedded default: the local fleet (router, ingest, dashboard, 3 sim stations) until Ctrl-C.
 run: setup
-	$(M2R) sim demo-check --bottle A --episodes 5 --seed 0
+	$(M2R) up
 
 lint: setup
 	$(VENV)/bin/ruff check .

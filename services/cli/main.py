@@ -33,31 +33,21 @@ class Command:
 
 COMMANDS: tuple[Command, ...] = (
     Command("router", "run a Zenoh router for the fleet", "services.router.cli"),
-    Command("master", "run a master-rig agent for one station", None, "the master agent (issue 4)"),
-    Command(
-        "ingest", "run the ingest service: validate, dedupe, write MCAP shards", None, "the ingest (issue 4)"
-    ),
-    Command(
-        "shards", "list, show and verify recorded shards", None, "the shard catalog (issue 4)", service=False
-    ),
-    Command("dashboard", "serve the live rerun dashboard", None, "the rerun dashboard (issue 4)"),
+    Command("master", "run a master-rig agent for one station", "services.master.cli"),
+    Command("ingest", "run the ingest service: validate, dedupe, write MCAP shards", "services.ingest.cli"),
+    Command("shards", "list, show and verify recorded shards", "services.ingest.shards_cli", service=False),
+    Command("dashboard", "serve the live rerun dashboard", "services.dashboard.cli"),
     Command("train", "train the paper's networks on recorded shards", None, "the trainer (issue 5)"),
     Command("trainer", "run the retraining service", None, "the retraining service (issue 5)"),
     Command(
-        "models",
-        "list, show, promote and roll back policy versions",
-        None,
-        "the model registry (issue 5)",
-        service=False,
+        "models", "list, show, promote and roll back policy versions", "trainer.registry.cli", service=False
     ),
     Command("robot", "run the robot agent (MuJoCo twin or UR5)", None, "the robot agent (issue 6)"),
     Command("eval", "evaluate a policy in the twin", None, "policy evaluation (issue 6)", service=False),
     Command("calibrate", "fit the master-to-robot calibration", None, "calibration (issue 7)", service=False),
-    Command(
-        "sim", "the simulated world: demo-check, render", None, "the simulated world (issue 3)", service=False
-    ),
+    Command("sim", "the simulated world: demo-check, render", "services.sim.cli", service=False),
     Command("kin", "UR5 forward and inverse kinematics", "services.kinematics.cli", service=False),
-    Command("up", "bring the whole local fleet up on this machine", None, "the local fleet (issue 7)"),
+    Command("up", "bring the whole local fleet up on this machine", "services.fleet.cli"),
 )
 
 

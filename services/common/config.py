@@ -27,8 +27,8 @@ T = TypeVar("T")
 SECTIONS: dict[str, str | None] = {
     "router": "services.router.settings:RouterSettings",
     "master": "services.master.settings:MasterSettings",
-    "ingest": None,
-    "dashboard": None,
+    "ingest": "services.ingest.settings:IngestSettings",
+    "dashboard": "services.dashboard.settings:DashboardSettings",
     "trainer": None,
     "robot": None,
     "calibrate": None,

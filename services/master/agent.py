@@ -4,6 +4,7 @@ The protocol is docs/delivery.md."""
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
 import time
@@ -87,7 +88,8 @@ class MasterAgent:
             request = wire.decode(
                 delivery_pb2.ResendRequest, query.payload.to_bytes() if query.payload else b""
             )
-            seqs = [s for r in request.ranges for s in range(r.first, r.last + 1)][:MAX_RESEND_PER_QUERY]
+            wanted = (s for r in request.ranges for s in range(r.first, r.last + 1))
+            seqs = list(itertools.islice(wanted, MAX_RESEND_PER_QUERY))
         except wire.WireError as e:
             self.stats.bad_queries += 1
             log.warning("bad resend query %s: %s", key, e)

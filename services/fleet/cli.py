@@ -1,0 +1,50 @@
+"""`m2r up`: the embedded default: the whole fleet on this machine."""
+
+from __future__ import annotations
+
+import argparse
+
+from services.common.cli_args import add_service_arguments
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_service_arguments(parser)
+    parser.add_argument("--masters", type=int, default=3, help="simulated master stations (default 3)")
+    parser.add_argument(
+        "--episodes", type=int, metavar="N", help="episodes per master (default: until Ctrl-C)"
+    )
+    parser.add_argument("--exit-when-done", action="store_true", help="with --episodes: exit once all are in")
+    parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
+    parser.add_argument("--bottle", choices=("A", "B", "C"), default="A")
+    parser.add_argument("--pace", type=float, default=1.0, help="sim time × real time (0: flat out)")
+    parser.add_argument("--no-dashboard", action="store_true", help="do not start the rerun dashboard")
+
+
+def run(args: argparse.Namespace) -> int:
+    import signal
+    import sys
+    import threading
+
+    from services.common.paths import m2r_home
+    from services.fleet.up import UpOptions, run_up
+
+    if args.masters < 1 or (args.episodes is not None and args.episodes < 1):
+        print("m2r up: --masters and --episodes must be at least 1", file=sys.stderr)
+        return 2
+    if args.exit_when_done and args.episodes is None:
+        print("m2r up: --exit-when-done needs --episodes N", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    opts = UpOptions(
+        home=m2r_home().resolve(),
+        masters=args.masters,
+        episodes=args.episodes,
+        port=args.port,
+        bottle=args.bottle,
+        pace=args.pace,
+        dashboard=not args.no_dashboard,
+        fleet=args.fleet or "local",
+    )
+    return run_up(opts, stop)

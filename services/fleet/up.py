@@ -1,0 +1,132 @@
+"""Bring the local fleet up: a router, the ingest, the dashboard and N simulated master stations.
+
+Each service is a separate process started with the same `m2r` command a lab would run on separate
+machines, connected to the router on loopback; their logs go to M2R_HOME/logs/. Ctrl-C stops the
+masters first (their spools stay on disk), then the ingest (open episodes stay .partial for recovery),
+then the dashboard and the router: nothing acknowledged is lost and nothing unacknowledged is dropped.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from m2r.v1 import ingest_pb2
+from services.common.config import ZenohSettings
+from services.common.keys import FleetKeys
+from services.common.session import open_session
+from services.fleet.processes import Child
+
+
+@dataclass
+class UpOptions:
+    home: Path
+    masters: int = 3
+    episodes: int | None = None  # per master; None: record until Ctrl-C
+    port: int = 7447
+    bottle: str = "A"
+    pace: float = 1.0
+    dashboard: bool = True
+    fleet: str = "local"
+
+
+def _services(opts: UpOptions, endpoint: str) -> tuple[Child, list[Child], list[Child]]:
+    logs = opts.home / "logs"
+    common = ["--connect", endpoint, "--fleet", opts.fleet]
+    router = Child("router", ["router", "--listen", endpoint, "--fleet", opts.fleet], logs / "router.log")
+    backbone = [Child("ingest", ["ingest", *common], logs / "ingest.log")]
+    if opts.dashboard:
+        backbone.append(Child("dashboard", ["dashboard", *common], logs / "dashboard.log"))
+    masters = []
+    for i in range(1, opts.masters + 1):
+        args = ["master", *common, "--station", f"station-{i}", "--rig", "sim", "--bottle", opts.bottle]
+        args += ["--seed", str(i * 100_000), "--pace", str(opts.pace)]
+        if opts.episodes is not None:
+            args += ["--episodes", str(opts.episodes)]
+        masters.append(Child(f"station-{i}", args, logs / f"station-{i}.log"))
+    return router, backbone, masters
+
+
+class StatusBoard:
+    """Keeps the latest IngestStatus, for one live status line."""
+
+    def __init__(self) -> None:
+        self.latest: ingest_pb2.IngestStatus | None = None
+        self.lock = threading.Lock()
+
+    def on_sample(self, sample) -> None:
+        status = ingest_pb2.IngestStatus.FromString(sample.payload.to_bytes())
+        with self.lock:
+            self.latest = status
+
+    def wait_newer_than(self, wall_ns: int, timeout_s: float) -> None:
+        """Wait for a status the ingest stamped after `wall_ns` (the final line must not be stale)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                if self.latest is not None and self.latest.stamp_wall_ns > wall_ns:
+                    return
+            time.sleep(0.1)
+
+    def line(self, masters: list[Child]) -> str:
+        with self.lock:
+            status = self.latest
+        per_station = {s.station: s for s in status.stations} if status else {}
+        parts = []
+        for m in masters:
+            s = per_station.get(m.name)
+            state = "running" if m.returncode is None else f"exited {m.returncode}"
+            parts.append(f"{m.name}: {s.episodes_committed if s else 0} committed ({state})")
+        rejected = sum(status.rejected.values()) if status else 0
+        return " | ".join(parts) + f" | rejected {rejected}"
+
+
+def run_up(opts: UpOptions, stop: threading.Event) -> int:
+    endpoint = f"tcp/127.0.0.1:{opts.port}"
+    env = {**os.environ, "M2R_HOME": str(opts.home)}
+    router, backbone, masters = _services(opts, endpoint)
+    started: list[Child] = []
+    try:
+        router.start(env)
+        started.append(router)
+        if router.wait_for_text("listening", 30) is None:
+            print(f"m2r up: the router did not start; see {router.log_path}", file=sys.stderr)
+            return 1
+        for child in [*backbone, *masters]:
+            child.start(env)
+            started.append(child)
+        print(
+            f"m2r up: fleet {opts.fleet!r} on {endpoint}, data in {opts.home}, logs in {opts.home / 'logs'}"
+        )
+        dashboard = next((c for c in backbone if c.name == "dashboard"), None)
+        if dashboard is not None:
+            url = dashboard.wait_for_text("open the viewer at ", 30)
+            print(f"m2r up: dashboard at {url}" if url else f"m2r up: no dashboard; see {dashboard.log_path}")
+        board = StatusBoard()
+        with open_session(ZenohSettings(connect=[endpoint])) as session:
+            sub = session.declare_subscriber(FleetKeys(opts.fleet).ingest_status(), board.on_sample)
+            while not stop.wait(2.0):
+                print(f"[{time.strftime('%H:%M:%S')}] {board.line(masters)}", flush=True)
+                if all(m.returncode is not None for m in masters):
+                    board.wait_newer_than(time.time_ns(), timeout_s=10.0)
+                    print(f"m2r up: done: {board.line(masters)}", flush=True)
+                    break
+                dead = [c.name for c in backbone if c.returncode is not None]
+                if dead:
+                    print(f"m2r up: {', '.join(dead)} exited; see {opts.home / 'logs'}", file=sys.stderr)
+                    return 1
+            sub.undeclare()
+        failed = [m.name for m in masters if m.returncode not in (None, 0)]
+        if failed:
+            print(f"m2r up: {', '.join(failed)} failed; see their logs", file=sys.stderr)
+            return 1
+        return 0
+    finally:
+        # Masters first, the router last: everyone can still talk while the others shut down.
+        for child in reversed(started):
+            child.stop()
+        print("m2r up: stopped")

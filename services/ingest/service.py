@@ -1,0 +1,288 @@
+"""The ingest process: a Zenoh client session, its subscribers and queries, and the writer thread.
+
+    Zenoh callbacks ──enqueue──▶ Inbox (bounded in bytes) ──▶ writer thread: Ingestor.handle / tick
+                                                                    │
+                   resend queries (session.get), Acks, IngestStatus ◀┘
+
+Only the writer thread touches episodes, shards and the catalog. Use `IngestService` in-process (tests,
+`m2r up`) or `serve` for the command:
+
+    with IngestService(cfg, home=tmp_path) as ingest:   # returns once subscribed and recovered
+        ...
+        ingest.counters.snapshot(), ingest.status()
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from m2r.v1 import delivery_pb2, ingest_pb2
+from services.common import wire
+from services.common.config import ServiceConfig
+from services.common.errors import M2RError
+from services.common.keys import FleetKeys, KeySpaceError, check_name
+from services.common.paths import m2r_home
+from services.common.session import DEMO_CONGESTION, SessionError, open_session
+from services.ingest.counters import Counters
+from services.ingest.inbox import Inbox
+from services.ingest.ingestor import Ingestor
+from services.ingest.items import Alive, Live, QueryDone, Reply
+from services.ingest.settings import IngestSettings
+
+log = logging.getLogger("m2r.ingest")
+
+TICK_S = 0.05
+_PROTOBUF = zenoh.Encoding.APPLICATION_PROTOBUF
+
+
+class ZenohTransport:
+    """The ingestor's network side: resend queries, acks, connectivity (see ingestor.Transport)."""
+
+    def __init__(self, session: zenoh.Session, keys: FleetKeys, inbox: Inbox, timeout_s: float) -> None:
+        self._session = session
+        self._keys = keys
+        self._inbox = inbox
+        self._timeout_s = timeout_s
+        self._ack_encoding = _PROTOBUF.with_schema(wire.schema_name(delivery_pb2.Ack))
+        self._request_encoding = _PROTOBUF.with_schema(wire.schema_name(delivery_pb2.ResendRequest))
+
+    def request_resend(
+        self, station: str, episode_uid: str, stream: str, request: bytes, query_id: int
+    ) -> None:
+        inbox = self._inbox
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            sample = reply.ok
+            if sample is not None:
+                payload = sample.payload.to_bytes()
+                inbox.put(
+                    Reply(station, episode_uid, stream, query_id, str(sample.encoding), payload), len(payload)
+                )
+            else:
+                text = reply.err.payload.to_bytes().decode("utf-8", errors="replace")
+                inbox.put_control(Reply(station, episode_uid, stream, query_id, error=text or "error"))
+
+        def on_done() -> None:
+            inbox.put_control(QueryDone(station, episode_uid, stream, query_id))
+
+        try:
+            self._session.get(
+                self._keys.spool(station, episode_uid, stream),
+                zenoh.handlers.Callback(on_reply, on_done),
+                payload=request,
+                encoding=self._request_encoding,
+                # The master replies once per message, all on the query's key: any consolidation would
+                # keep only the last reply per key.
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=self._timeout_s,
+            )
+        except (zenoh.ZError, KeySpaceError) as e:
+            log.error("resend query for %s %s %s failed: %s", station, episode_uid, stream, e)
+            inbox.put_control(QueryDone(station, episode_uid, stream, query_id))
+
+    def publish_ack(self, station: str, ack: bytes) -> None:
+        try:
+            self._session.put(
+                self._keys.ack(station), ack, encoding=self._ack_encoding, congestion_control=DEMO_CONGESTION
+            )
+        except zenoh.ZError as e:  # the master re-puts its end until it hears the Ack: it is sent again
+            log.error("cannot publish the Ack for %s: %s", station, e)
+
+    def is_connected(self) -> bool:
+        info = self._session.info
+        return bool(info.routers_zid() or info.peers_zid())
+
+
+class IngestService:
+    """The ingest, run in this process: `start()`, then `stop()` (or use it as a context manager)."""
+
+    def __init__(self, cfg: ServiceConfig[IngestSettings], *, home: Path | None = None) -> None:
+        self.cfg = cfg
+        self.settings = cfg.service
+        self.home = (home or m2r_home()).resolve()
+        self.keys = FleetKeys(cfg.common.fleet)
+        self.counters = Counters()
+        self.ingest_id = ""
+        self._inbox = Inbox(self.settings.queue_max_bytes)
+        self._stop = threading.Event()
+        self._started = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._thread_error: BaseException | None = None
+        self._session: zenoh.Session | None = None
+        self._declared: list = []
+        self._ingestor: Ingestor | None = None
+        self._status_encoding = _PROTOBUF.with_schema(wire.schema_name(ingest_pb2.IngestStatus))
+
+    # -- life cycle ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Open the session, recover partial shards, subscribe; raises M2RError if any of it fails."""
+        self._session = open_session(self.cfg.common.zenoh)
+        try:
+            self.ingest_id = check_name("ingest_id", self.settings.ingest_id or str(self._session.zid()))
+            transport = ZenohTransport(self._session, self.keys, self._inbox, self.settings.resend_timeout_s)
+            self._ingestor = Ingestor(
+                self.settings,
+                self.cfg.common.fleet,
+                self.home,
+                transport,
+                self.counters,
+                ingest_id=self.ingest_id,
+            )
+            self._thread = threading.Thread(target=self._writer, name="m2r-ingest-writer", daemon=True)
+            self._thread.start()
+            self._started.wait()
+            if self._thread_error is not None:
+                raise M2RError(f"the ingest could not start: {self._thread_error}") from self._thread_error
+            self._subscribe()
+        except BaseException:
+            self.stop()
+            raise
+        log.info("ingest %s: fleet %r, data under %s", self.ingest_id, self.cfg.common.fleet, self.home)
+        if self.settings.max_payload_bytes > self.cfg.common.zenoh.max_message_bytes:
+            log.warning(
+                "[ingest] max_payload_bytes (%d) is above [zenoh] max_message_bytes (%d): larger messages "
+                "are dropped by the transport without a count",
+                self.settings.max_payload_bytes,
+                self.cfg.common.zenoh.max_message_bytes,
+            )
+
+    def _subscribe(self) -> None:
+        session, inbox = self._session, self._inbox
+        # keys.py builds concrete liveliness keys only; every master's is that key with the id as '*'.
+        alive_prefix = self.keys.alive("master", "x")[: -len("x")]
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            station = str(sample.key_expr)[len(alive_prefix) :]
+            inbox.put_control(Alive(station, sample.kind == zenoh.SampleKind.PUT))
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            # Buffering: enqueue only; the Inbox is bounded in bytes and waits when full (see inbox.py),
+            # which pushes back to the masters' BLOCK publishers instead of dropping anything.
+            payload = sample.payload.to_bytes()
+            inbox.put(Live(str(sample.key_expr), str(sample.encoding), payload), len(payload))
+
+        liveliness = session.liveliness()
+        self._declared.append(liveliness.declare_subscriber(f"{alive_prefix}*", on_alive, history=True))
+        self._declared.append(session.declare_subscriber(self.keys.all_master_streams(), on_sample))
+        self._declared.append(liveliness.declare_token(self.keys.alive("ingest", self.ingest_id)))
+
+    def stop(self) -> None:
+        """Stop taking samples, let the writer finish the item in hand, close partials, close the session."""
+        self._stop.set()
+        self._inbox.close()
+        if self._thread is not None:
+            self._thread.join(timeout=60)
+            if self._thread.is_alive():
+                log.error("the writer thread did not stop within 60 s")
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as e:
+                log.warning("undeclaring %s: %s", entity, e)
+        self._declared.clear()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> IngestService:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.stop()
+
+    # -- the writer thread --------------------------------------------------------------------------
+    def _writer(self) -> None:
+        ingestor = self._ingestor
+        try:
+            ingestor.start()
+        except (M2RError, OSError) as e:
+            self._thread_error = e
+            ingestor.shutdown()
+            self._started.set()
+            return
+        self._started.set()
+        next_tick = next_status = 0.0
+        try:
+            while not self._stop.is_set():
+                item = self._inbox.get(TICK_S)
+                if item is not None:
+                    try:
+                        ingestor.handle(item)
+                    except Exception:  # a bug must cost one sample, not the service; it is logged loudly
+                        log.exception(
+                            "internal error handling %s; the sample is dropped", type(item).__name__
+                        )
+                        self.counters.bump("internal_errors")
+                now = time.monotonic()
+                if now >= next_tick:
+                    next_tick = now + TICK_S
+                    try:
+                        ingestor.tick()
+                    except Exception:
+                        log.exception("internal error in the ingest's timing rules")
+                        self.counters.bump("internal_errors")
+                if now >= next_status:
+                    next_status = now + self.settings.status_period_s
+                    self._publish_status()
+        finally:
+            ingestor.shutdown()
+
+    def _publish_status(self) -> None:
+        try:
+            self._session.put(
+                self.keys.ingest_status(), self.status().SerializeToString(), encoding=self._status_encoding
+            )
+        except zenoh.ZError as e:
+            log.warning("cannot publish the ingest status: %s", e)
+
+    # -- what the ingest says about itself ------------------------------------------------------------
+    def status(self) -> ingest_pb2.IngestStatus:
+        return self.counters.to_status(self.ingest_id, time.time_ns())
+
+    @property
+    def backpressure_waits(self) -> int:
+        """How many times a Zenoh callback had to wait for room in the inbox."""
+        return self._inbox.waits
+
+
+def serve(
+    cfg: ServiceConfig[IngestSettings],
+    stop: threading.Event | None = None,
+    *,
+    home: Path | None = None,
+    ready: threading.Event | None = None,
+) -> int:
+    """Run the ingest until SIGINT/SIGTERM (or `stop` is set); returns the exit status."""
+    stop = stop or threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    service = IngestService(cfg, home=home)
+    try:
+        try:
+            service.start()
+        except (SessionError, M2RError, OSError) as e:
+            print(f"m2r ingest: {e}", file=sys.stderr)
+            return 1
+        print(
+            f"m2r ingest: {service.ingest_id} ready, fleet {cfg.common.fleet!r}, data under {service.home}",
+            flush=True,
+        )
+        if ready is not None:
+            ready.set()
+        stop.wait()
+        service.stop()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print("m2r ingest: stopped", flush=True)
+    return 0
