@@ -16,7 +16,7 @@ from services.common import wire
 from services.common.errors import WireError
 from services.common.keys import STREAMS
 
-# An aborted episode's extent is unknown: its spool is probed this far beyond the highest seq seen.
+# An aborted episode whose abort event states no extent: its spool is probed this far past the highest seq.
 TAIL_PROBE = 1 << 16
 
 
@@ -206,18 +206,25 @@ class Episode:
             self.subtasks.append(Subtask(name, h.capture_wall_ns, h.capture_mono_ns, h.seq))
             self.subtasks.sort(key=lambda s: s.seq)
         elif kind == "end" and not self.ended:
-            extent: dict[str, int | None] = {s: None for s in STREAMS}
-            for count in event.end.streams:
-                name = wire.STREAM_NAME.get(count.stream)
-                if name is not None:
-                    extent[name] = count.last_seq if count.count > 0 else None
-            extent["events"] = max(h.seq, extent["events"] if extent["events"] is not None else -1)
-            self.end_last_seq = extent
+            self.end_last_seq = self._extent(event.end.streams, h.seq)
             self.ended, self.end_seq = "end", h.seq
             self.task_success = event.end.task_success
         elif kind == "abort" and not self.ended:
             self.ended, self.end_seq = "abort", h.seq
             self.abort_reason = event.abort.reason
+            if event.abort.streams:  # the master said what its spool holds: the extent is exact
+                self.end_last_seq = self._extent(event.abort.streams, h.seq)
+
+    @staticmethod
+    def _extent(counts, closing_seq: int) -> dict[str, int | None]:
+        """Last seq per stream from an end/abort event's StreamCount list (None: the stream sent nothing)."""
+        extent: dict[str, int | None] = {s: None for s in STREAMS}
+        for count in counts:
+            name = wire.STREAM_NAME.get(count.stream)
+            if name is not None:
+                extent[name] = count.last_seq if count.count > 0 else None
+        extent["events"] = max(closing_seq, extent["events"] if extent["events"] is not None else -1)
+        return extent
 
     def is_end_event(self, stream: str, seq: int) -> bool:
         return stream == "events" and self.ended != "" and seq == self.end_seq

@@ -320,6 +320,8 @@ class Ingestor:
         self.counters.add(ep.station, "bytes_written", len(accepted.payload))
         if ep.ended == "end" and ep.is_complete():
             self._commit(op, "committed")
+        elif ep.ended == "abort" and ep.end_last_seq is not None and ep.is_complete():
+            self._commit(op, "aborted", ep.abort_reason or "aborted by its master")
 
     def _drop(self, op: _Open) -> None:
         """Forget an episode without acking it (its spool stays with the master; its partial on disk)."""

@@ -144,6 +144,31 @@ def test_a_killed_master_aborts_its_episode_and_spares_the_others(router, tmp_pa
     assert by_station["station-2"].status == "aborted"
 
 
+def test_a_restarted_master_closes_its_cut_episode_from_the_spool(router, tmp_path: Path) -> None:
+    ing = ingest(tmp_path, router.endpoint)
+    station = master(tmp_path, router.endpoint, "station-1", 31, 1, "--pace", "1")
+    try:
+        assert wait_until(lambda: any((tmp_path / "shards").rglob("*.partial")), timeout_s=60)
+        time.sleep(2.0)
+        station.send_signal(signal.SIGKILL)
+        station.wait()
+        # The restarted master finds the cut episode in its spool, aborts it stating what it holds,
+        # and records a new one.
+        station = master(tmp_path, router.endpoint, "station-1", 32, 1)
+        assert station.wait(timeout=300) == 0, (tmp_path / "station-1.log").read_text()[-3000:]
+    finally:
+        stop(station)
+        stop(ing)
+    records = sorted(committed(tmp_path).values(), key=lambda r: r.status)
+    assert [r.status for r in records] == ["aborted", "committed"]
+    cut = records[0]
+    assert cut.lost == 0 and "restarted" in cut.abort_reason
+    assert_complete_and_unique(tmp_path, records[1])
+    contents = read_shard(tmp_path / cut.path)
+    for stream in wire.STREAM_MESSAGES:  # every message the killed master had spooled is in its shard
+        assert contents.seqs(stream) == list(range(cut.streams[stream].messages)), stream
+
+
 def test_a_router_outage_mid_episode_is_spooled_then_drained(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = RouterProcess(endpoint)
