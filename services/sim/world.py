@@ -1,0 +1,243 @@
+"""SimWorld: one MuJoCo model + data with named handles, episode reset, servo commands and raw readings.
+
+Every reading returns a fresh array (never a view into MjData), in the unit and frame its name says.
+Frames: world (z up), base (an arm's DH frame 0), tip (between the finger pads, z along the tool axis,
+y along the finger travel), ft (the F/T sensor: flange orientation, origin at the sensor's face).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from services.sim.bottles import BottleSpec, bottle_spec
+from services.sim.layout import ARMS
+from services.sim.scene import SceneConfig, build_model
+
+
+@dataclass(frozen=True)
+class ArmIds:
+    qpos: np.ndarray  # (6,) qpos addresses of joints 1..6
+    dof: np.ndarray  # (6,) dof addresses
+    actuators: np.ndarray  # (6,) joint servo actuator ids
+    grip_actuator: int
+    finger_qpos: np.ndarray  # (2,)
+    finger_dof: np.ndarray  # (2,)
+    ft_force_adr: int
+    ft_torque_adr: int
+    tip_site: int
+    ft_site: int
+    base_body: int
+    pad_geoms: tuple[int, int]
+    gripper_geoms: frozenset[int]
+
+
+def _arm_ids(model: mujoco.MjModel, arm: str) -> ArmIds:
+    p = f"{arm}_"
+    joints = [model.joint(f"{p}j{i}").id for i in range(1, 7)]
+    fingers = [model.joint(f"{p}finger_{s}").id for s in "ab"]
+    gripper_bodies = {model.body(f"{p}gripper").id, *(model.body(f"{p}finger_{s}").id for s in "ab")}
+    return ArmIds(
+        qpos=np.array([model.jnt_qposadr[j] for j in joints]),
+        dof=np.array([model.jnt_dofadr[j] for j in joints]),
+        actuators=np.array([model.actuator(f"{p}j{i}").id for i in range(1, 7)]),
+        grip_actuator=model.actuator(f"{p}grip").id,
+        finger_qpos=np.array([model.jnt_qposadr[j] for j in fingers]),
+        finger_dof=np.array([model.jnt_dofadr[j] for j in fingers]),
+        ft_force_adr=int(model.sensor_adr[model.sensor(f"{p}ft_force").id]),
+        ft_torque_adr=int(model.sensor_adr[model.sensor(f"{p}ft_torque").id]),
+        tip_site=model.site(f"{p}tip").id,
+        ft_site=model.site(f"{p}ft").id,
+        base_body=model.body(f"{p}base").id,
+        pad_geoms=(model.geom(f"{p}pad_a").id, model.geom(f"{p}pad_b").id),
+        gripper_geoms=frozenset(
+            int(g) for g in np.nonzero(np.isin(model.geom_bodyid, list(gripper_bodies)))[0]
+        ),
+    )
+
+
+@dataclass(frozen=True)
+class EpisodeSetup:
+    """What an episode starts from: the bottle's pose on the table and the cap's hidden torque."""
+
+    bottle_xy_m: tuple[float, float]
+    bottle_yaw_rad: float
+    cap_torque_nm: float
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, spec: BottleSpec, region) -> EpisodeSetup:
+        return cls(
+            bottle_xy_m=(float(rng.uniform(*region.x_m)), float(rng.uniform(*region.y_m))),
+            bottle_yaw_rad=float(rng.uniform(*region.yaw_rad)),
+            cap_torque_nm=float(rng.uniform(*spec.cap_torque_nm)),
+        )
+
+
+def _pose(pos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = xmat.reshape(3, 3)
+    out[:3, 3] = pos
+    return out
+
+
+class SimWorld:
+    """The scene of one variant; physics advances only through step()."""
+
+    def __init__(self, config: SceneConfig | None = None) -> None:
+        self.config = config or SceneConfig()
+        self.model = build_model(self.config)
+        self.data = mujoco.MjData(self.model)
+        self.spec: BottleSpec = bottle_spec(self.config.bottle)
+        self.arms = {arm: _arm_ids(self.model, arm) for arm in ARMS}
+        mujoco.mj_forward(self.model, self.data)
+        self._world_from_base = {
+            arm: _pose(self.data.xpos[ids.base_body], self.data.xmat[ids.base_body])
+            for arm, ids in self.arms.items()
+        }
+        m = self.model
+        self._bottle_qpos = int(m.jnt_qposadr[m.joint("bottle").id])
+        self._cap_qpos = int(m.jnt_qposadr[m.joint("cap").id])
+        self.cap_dof = int(m.jnt_dofadr[m.joint("cap").id])  # the hinge whose frictionloss is the cap torque
+        self.bottle_body = m.body("bottle").id
+        self.cap_body = m.body("cap").id
+        self.cap_geom = m.geom("cap").id
+        self.bottle_geoms = frozenset(
+            int(g) for g in np.nonzero(m.geom_bodyid == self.bottle_body)[0] if m.geom_conaffinity[g] & 2
+        )
+        self._kd_over_kp = {
+            arm: np.asarray(self.config.gains.kd_nms_per_rad) / np.asarray(self.config.gains.kp_nm_per_rad)
+            for arm in ARMS
+        }
+
+    # --- episode ---------------------------------------------------------------------------------------
+
+    def reset(self, setup: EpisodeSetup, q_home: dict[str, np.ndarray], gripper_open_m: float) -> None:
+        """Arms at q_home with their grippers open, the bottle standing at the setup's pose, time 0."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        for arm, ids in self.arms.items():
+            d.qpos[ids.qpos] = q_home[arm]
+            d.qpos[ids.finger_qpos] = gripper_open_m / 2
+            d.ctrl[ids.actuators] = q_home[arm]
+            d.ctrl[ids.grip_actuator] = gripper_open_m
+        yaw = setup.bottle_yaw_rad
+        d.qpos[self._bottle_qpos : self._bottle_qpos + 7] = (
+            *setup.bottle_xy_m,
+            self.config.layout.table_top_z_m,
+            np.cos(yaw / 2),
+            0.0,
+            0.0,
+            np.sin(yaw / 2),
+        )
+        m.dof_frictionloss[self.cap_dof] = setup.cap_torque_nm
+        mujoco.mj_forward(m, d)
+
+    def step(self, n: int = 1) -> None:
+        mujoco.mj_step(self.model, self.data, nstep=n)
+
+    @property
+    def time_s(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def time_ns(self) -> int:
+        return round(self.data.time * 1e9)
+
+    # --- commands -------------------------------------------------------------------------------------
+
+    def set_joint_targets(
+        self, arm: str, q_ref_rad: np.ndarray, qdot_ref_rad_s: np.ndarray | None = None
+    ) -> None:
+        """Joint servo references; the velocity reference is fed forward through the position target,
+        kp·(q_ref + kd/kp·qdot_ref − q) − kd·qdot = kp·(q_ref − q) + kd·(qdot_ref − qdot)."""
+        ctrl = np.asarray(q_ref_rad, dtype=float)
+        if qdot_ref_rad_s is not None:
+            ctrl = ctrl + self._kd_over_kp[arm] * np.asarray(qdot_ref_rad_s, dtype=float)
+        self.data.ctrl[self.arms[arm].actuators] = ctrl
+
+    def set_gripper(self, arm: str, opening_m: float) -> None:
+        """The gripper's opening command (m); below the held object's width the difference is squeeze."""
+        self.data.ctrl[self.arms[arm].grip_actuator] = opening_m
+
+    # --- readings (copies) ---------------------------------------------------------------------------
+
+    def world_from_base(self, arm: str) -> np.ndarray:
+        return self._world_from_base[arm].copy()
+
+    def joint_angles_rad(self, arm: str) -> np.ndarray:
+        """The arm's true joint angles (rad)."""
+        return self.data.qpos[self.arms[arm].qpos].copy()
+
+    def joint_velocities_rad_s(self, arm: str) -> np.ndarray:
+        return self.data.qvel[self.arms[arm].dof].copy()
+
+    def gravity_torque_nm(self, arm: str) -> np.ndarray:
+        """Torque each joint needs to hold the arm and gripper against gravity (N·m)."""
+        return self.data.qfrc_gravcomp[self.arms[arm].dof].copy()
+
+    def gripper_command_m(self, arm: str) -> float:
+        return float(self.data.ctrl[self.arms[arm].grip_actuator])
+
+    def gripper_gap_m(self, arm: str) -> float:
+        """Distance between the finger pads (m)."""
+        return float(self.data.qpos[self.arms[arm].finger_qpos].sum())
+
+    def grip_force_n(self, arm: str) -> float:
+        """Squeeze of the gripper's servo (N, ≥ 0 when closing on something)."""
+        return float(max(0.0, -self.data.actuator_force[self.arms[arm].grip_actuator]))
+
+    def wrench_ft(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
+        """(force N, torque N·m) the rod exerts on the gripper, in the F/T sensor frame (gravity included)."""
+        ids, s = self.arms[arm], self.data.sensordata
+        return s[ids.ft_force_adr : ids.ft_force_adr + 3].copy(), s[
+            ids.ft_torque_adr : ids.ft_torque_adr + 3
+        ].copy()
+
+    def world_from_tip(self, arm: str) -> np.ndarray:
+        """The true gripper tip pose in the world (what a motion-capture system measures)."""
+        site = self.arms[arm].tip_site
+        return _pose(self.data.site_xpos[site], self.data.site_xmat[site])
+
+    def base_from_tip(self, arm: str) -> np.ndarray:
+        return np.linalg.inv(self._world_from_base[arm]) @ self.world_from_tip(arm)
+
+    def world_from_bottle(self) -> np.ndarray:
+        b = self.bottle_body
+        return _pose(self.data.xpos[b], self.data.xmat[b])
+
+    def world_cap_centre_m(self) -> np.ndarray:
+        return self.data.xpos[self.cap_body].copy()
+
+    def cap_angle_rad(self) -> float:
+        """How far the cap has turned open (rad, counter-clockwise seen from above the bottle)."""
+        return float(self.data.qpos[self._cap_qpos])
+
+    def bottle_tilt_rad(self) -> float:
+        """Angle between the bottle's axis and the vertical."""
+        return float(np.arccos(np.clip(self.data.xmat[self.bottle_body][8], -1.0, 1.0)))
+
+    def pad_contacts(self, arm: str, geoms: frozenset[int]) -> tuple[bool, bool]:
+        """Whether each finger pad of the arm touches any of `geoms`."""
+        d = self.data
+        pairs = d.contact.geom[: d.ncon]
+        touching = []
+        for pad in self.arms[arm].pad_geoms:
+            hit = False
+            for g1, g2 in pairs:
+                other = g2 if g1 == pad else g1 if g2 == pad else -1
+                if other in geoms:
+                    hit = True
+                    break
+            touching.append(hit)
+        return touching[0], touching[1]
+
+    def warning_counts(self) -> dict[str, int]:
+        """MuJoCo's warning counters by name (all zero in a healthy run)."""
+        members = mujoco.mjtWarning.__members__.items()
+        return {
+            name: int(self.data.warning[int(w)].number)
+            for name, w in members
+            if int(w) < len(self.data.warning)
+        }

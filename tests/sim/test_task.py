@@ -1,0 +1,90 @@
+"""The task physics and its detectors: success, slip without F/T adaptation, the calibrated replay."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.sim.demonstrator import DemoConfig
+from services.sim.detectors import TaskMonitor
+from services.sim.recording import record
+from services.sim.replay import TwinReplayer
+from services.sim.rig import RigConfig, SimRig, episode_setup
+from services.sim.samples import EpisodeEnd
+from services.sim.scene import SceneConfig
+from services.sim.world import EpisodeSetup, SimWorld
+
+
+def _high_torque_seed(rig: SimRig, above_nm: float = 0.38) -> int:
+    return next(s for s in range(100) if episode_setup(s, rig.world).cap_torque_nm > above_nm)
+
+
+def test_the_reference_demonstration_succeeds_at_every_subtask(master_episode: list) -> None:
+    end = master_episode[-1]
+    assert isinstance(end, EpisodeEnd)
+    assert end.outcome.cumulative() == {"GraspBottle": True, "GraspCap": True, "Rotate": True}, (
+        end.outcome.reason
+    )
+    assert end.outcome.cap_angle_rad >= np.radians(90)
+
+
+def test_without_ft_adaptation_a_stiff_cap_slips_and_rotate_fails() -> None:
+    outcomes = {}
+    for adapt in (True, False):
+        with SimRig(RigConfig(render=False, demo=DemoConfig(adapt_to_ft=adapt))) as rig:
+            seed = _high_torque_seed(rig)
+            outcomes[adapt] = record(rig.episode(seed), seed).outcome
+    assert outcomes[True].success["Rotate"], outcomes[True].reason
+    assert not outcomes[False].success["Rotate"]
+    assert outcomes[False].success["GraspCap"]  # same grasp; only the squeeze during strokes differs
+    assert outcomes[False].slip_rad > outcomes[True].slip_rad + np.radians(20)
+
+
+def test_the_cap_holds_below_its_required_torque_and_turns_above_it() -> None:
+    world = SimWorld(SceneConfig())
+    from services.sim.demonstrator import home_tip_poses
+    from services.sim.rig import home_joint_angles
+
+    q = home_joint_angles(world, home_tip_poses())
+    turned = {}
+    for torque_nm in (0.15, 0.45):
+        world.reset(EpisodeSetup((0.47, 0.0), 0.0, cap_torque_nm=0.3), q, 0.085)
+        for _ in range(250):  # 0.5 s with a pure torque on the cap
+            world.data.qfrc_applied[world.cap_dof] = torque_nm
+            world.step()
+        turned[torque_nm] = world.cap_angle_rad()
+    assert abs(turned[0.15]) < np.radians(0.5)
+    assert turned[0.45] > np.radians(20)
+
+
+def test_detectors_refuse_an_empty_grasp() -> None:
+    world = SimWorld(SceneConfig())
+    from services.sim.demonstrator import home_tip_poses
+    from services.sim.rig import home_joint_angles
+
+    world.reset(EpisodeSetup((0.47, 0.0), 0.0, 0.2), home_joint_angles(world, home_tip_poses()), 0.085)
+    monitor = TaskMonitor(world)
+    assert not monitor.end("GraspBottle") and "right pads" in monitor.outcome.reason["GraspBottle"]
+    assert not monitor.end("GraspCap") and "left pads" in monitor.outcome.reason["GraspCap"]
+    assert not monitor.end("Rotate")
+    assert monitor.outcome.cumulative() == {"GraspBottle": False, "GraspCap": False, "Rotate": False}
+    with pytest.raises(ValueError):
+        monitor.end("Dance")
+
+
+def test_the_calibrated_replay_succeeds_and_corrects_the_sag(
+    master_episode: list, calibration_session
+) -> None:
+    from services.sim.recording import Recording
+
+    rec = Recording(0)
+    for s in master_episode:
+        rec.add(s)
+    cal = calibration_session.calibration
+    calibrated = TwinReplayer("A", cal).replay(rec)
+    assert calibrated.cumulative()["Rotate"], calibrated.reason
+    # Uncalibrated, the twin's tip rides ~2 cm above where the demonstrator's was.
+    twin = TwinReplayer("A", None)
+    target = twin.target("left", rec.joints["left"][-1].q_rad)
+    good = TwinReplayer("A", cal).target("left", rec.joints["left"][-1].q_rad)
+    assert 0.012 < target[2, 3] - good[2, 3] < 0.03
