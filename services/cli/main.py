@@ -44,7 +44,7 @@ COMMANDS: tuple[Command, ...] = (
     ),
     Command("robot", "run the robot agent (MuJoCo twin or UR5)", None, "the robot agent (issue 6)"),
     Command("eval", "evaluate a policy in the twin", None, "policy evaluation (issue 6)", service=False),
-    Command("calibrate", "fit the master-to-robot calibration", None, "calibration (issue 7)", service=False),
+    Command("calibrate", "fit the master-to-robot calibration", "services.calibration.cli", service=False),
     Command("sim", "the simulated world: demo-check, render", "services.sim.cli", service=False),
     Command("kin", "UR5 forward and inverse kinematics", "services.kinematics.cli", service=False),
     Command("up", "bring the whole local fleet up on this machine", "services.fleet.cli"),
