@@ -18,6 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bottle", choices=("A", "B", "C"), default="A")
     parser.add_argument("--pace", type=float, default=1.0, help="sim time × real time (0: flat out)")
     parser.add_argument("--no-dashboard", action="store_true", help="do not start the rerun dashboard")
+    parser.add_argument("--calibration", metavar="FILE", help="calibration artifact every station applies")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,5 +47,6 @@ def run(args: argparse.Namespace) -> int:
         pace=args.pace,
         dashboard=not args.no_dashboard,
         fleet=args.fleet or "local",
+        calibration=args.calibration or "",
     )
     return run_up(opts, stop)

@@ -32,6 +32,7 @@ class UpOptions:
     pace: float = 1.0
     dashboard: bool = True
     fleet: str = "local"
+    calibration: str = ""  # artifact every station applies (m2r calibrate); empty: uncalibrated
 
 
 def _services(opts: UpOptions, endpoint: str) -> tuple[Child, list[Child], list[Child]]:
@@ -47,6 +48,8 @@ def _services(opts: UpOptions, endpoint: str) -> tuple[Child, list[Child], list[
         args += ["--seed", str(i * 100_000), "--pace", str(opts.pace)]
         if opts.episodes is not None:
             args += ["--episodes", str(opts.episodes)]
+        if opts.calibration:
+            args += ["--calibration", opts.calibration]
         masters.append(Child(f"station-{i}", args, logs / f"station-{i}.log"))
     return router, backbone, masters
 

@@ -24,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --episodes: how long to wait for acks",
     )
     parser.add_argument("--pace", type=float, help="sim/replay: capture clock × real time (0: flat out)")
+    parser.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="calibration artifact applied to FK(encoders) (default: [master])",
+    )
     sim = parser.add_argument_group("sim rig")
     sim.add_argument("--bottle", choices=("A", "B", "C"), default="A", help="bottle of the simulated task")
     sim.add_argument("--seed", type=int, default=0, help="seed of the first simulated episode")
@@ -55,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
     s.station = args.station or s.station
     s.rig = args.rig or s.rig
     s.pace = s.pace if args.pace is None else args.pace
+    s.calibration = args.calibration or s.calibration
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
