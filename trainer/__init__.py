@@ -11,4 +11,10 @@ normalization per-feature mean/std (normalization.json)
 registry/     immutable signed versions, aliases, `m2r models`, announcements, Zenoh serve/fetch
 synthetic     learnable synthetic steps; `python -m trainer.synthetic` (the torchrun/DDP check)
 dist          the process's place in a torchrun job
+dataset/      recorded shards → per-subtask steps at the control rate (decode cache, split, provenance)
+labels/       the global/local labelling workflow for real data (`m2r label`)
+evaluate      zero-motion baselines, scoring a version on today's validation split, the regression gate
+jobs          one training job: datasets → train_policy → a signed version (`m2r train`, the service)
+train_cli     `m2r train` (also `torchrun -m trainer.train_cli` for DDP)
+service       the retraining service `m2r trainer` (service_cli), configured by settings.TrainerSettings
 """

@@ -125,8 +125,13 @@ def publish_policy(
     *,
     normalization: Mapping,
     provenance: store.Provenance,
+    dataset: Mapping | None = None,
 ) -> Path:
-    """Write the trained networks as a new signed version under home/models (key under home/keys)."""
+    """Write the trained networks as a new signed version under home/models (key under home/keys).
+    `dataset` (how the data were cut: rate, labels, the split's episodes) goes into config.json."""
+    extra = policy_config(trained.specs, trained.profile)
+    if dataset is not None:
+        extra["dataset"] = dict(dataset)
     return store.write_version(
         store.models_root(home),
         policy,
@@ -135,7 +140,7 @@ def publish_policy(
         normalization=normalization,
         metrics=trained.metrics,
         provenance=provenance,
-        extra_config=policy_config(trained.specs, trained.profile),
+        extra_config=extra,
     )
 
 

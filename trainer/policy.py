@@ -72,6 +72,12 @@ class Policy:
         self.nets = {n: m.to(self.device) for n, m in model_version.build_all().items()}
         self.norm = Normalization.from_dict(model_version.normalization)
 
+    def _stat(self, subtask: str, key: str) -> str:
+        """The normalisation stat for `key`: the subtask's own ("GraspCap/state", written by
+        trainer.dataset) when the version has it, else the policy-wide one ("state")."""
+        scoped = f"{subtask}/{key}"
+        return scoped if scoped in self.norm.stats else key
+
     def _net(self, subtask: str, role: str) -> torch.nn.Module:
         return self.nets[self.subtasks[subtask]["networks"][role]]
 
@@ -93,15 +99,17 @@ class Policy:
         view = global_view.to(self.device, torch.float32)[None]  # (1, E, 3, G, G)
         if view.shape[-2:] != (g, g):
             raise ValueError(f"global view must be {g}×{g} px for this version, got {tuple(view.shape[-2:])}")
-        state = self.norm.normalize(K.STATE, torch.as_tensor(encode10(state7), dtype=torch.float32)[None])
+        state = self.norm.normalize(
+            self._stat(subtask, K.STATE), torch.as_tensor(encode10(state7), dtype=torch.float32)[None]
+        )
         state = state.to(self.device)
         ft = None
         if spec["uses_wrench"]:
             if wrench is None:
                 raise ValueError(f"{subtask} needs the F/T window")
-            ft = self.norm.normalize(K.WRENCH, torch.as_tensor(wrench, dtype=torch.float32)[None]).to(
-                self.device
-            )
+            ft = self.norm.normalize(
+                self._stat(subtask, K.WRENCH), torch.as_tensor(wrench, dtype=torch.float32)[None]
+            ).to(self.device)
         route, gaze, p_local = spec["route"], None, None
         if route == "no_gaze":
             out = self._net(subtask, "no_gaze")(view, state, ft)
@@ -119,5 +127,5 @@ class Policy:
                 out = self._net(subtask, "global")(fovea, state, gaze)
             else:
                 raise ConfigError(f"version {self.version}: unknown route {route!r} for {subtask}")
-        action = self.norm.denormalize(K.ACTION, out.cpu())[0].numpy().astype(np.float64)
+        action = self.norm.denormalize(self._stat(subtask, K.ACTION), out.cpu())[0].numpy().astype(np.float64)
         return Action(action, route, None if gaze is None else gaze[0].cpu().numpy(), p_local)

@@ -11,7 +11,7 @@ from services.cli import main as cli
 from tests.conftest import REPO, free_port, m2r_command
 
 CONTRACT = [
-    *("router", "master", "ingest", "shards", "dashboard", "train", "trainer", "models"),
+    *("router", "master", "ingest", "shards", "dashboard", "train", "trainer", "label", "models"),
     *("robot", "eval", "calibrate", "sim", "kin", "up"),
 ]
 

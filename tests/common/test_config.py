@@ -54,7 +54,7 @@ def test_no_file_means_defaults() -> None:
         ("[zenoh]\nmax_message_bytes = 10\n", "zenoh.max_message_bytes"),
         ("colour = 'red'\n", "colour"),
         ("[ingest]\nworkers = 2\n", "ingest.workers"),
-        ("[robot]\nbackend = 'twin'\n", "[robot]"),
+        ("[calibrate]\nwaypoints = 5\n", "[calibrate]"),
     ],
 )
 def test_bad_values_are_rejected_with_the_key_named(tmp_path: Path, text: str, named: str) -> None:

@@ -1,0 +1,187 @@
+"""Datasets from shards: alignment at the control rate, the batch contract, the split, the decode cache,
+provenance, and which episodes are used."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from services.ingest.catalog import Catalog
+from services.kinematics.state import action7
+from tests.trainer.conftest import copy_home, episodes_of
+from trainer import batch as K
+from trainer.dataset import build as build_mod
+from trainer.dataset import episode as episode_mod
+from trainer.dataset.build import build_corpus, split_episodes
+from trainer.dataset.episode import DatasetError, EpisodeStreams, cache_path, load_cache
+from trainer.dataset.steps import episode_steps
+from trainer.networks.foveation import foveate
+from trainer.profiles import get_profile
+
+SMOKE = get_profile("smoke")
+MS = 1_000_000
+
+
+def synthetic_streams(*, gaze_gap_s: tuple[float, float] | None = None) -> EpisodeStreams:
+    """2 s of streams: joints 100 Hz with x = t, frames 10 Hz (+2 ms) whose pixels hold their index,
+    gaze 120 Hz, wrench 500 Hz with every channel = sample index; GraspBottle from 0.25 s, GraspCap 1 s."""
+    j_t = np.arange(0, 2000, 10, dtype=np.int64) * MS
+    state = np.zeros((len(j_t), 2, 7))
+    state[:, :, 0] = j_t[:, None] / 1e9
+    f_t = (np.arange(20, dtype=np.int64) * 100 + 2) * MS
+    frames = np.broadcast_to(
+        np.arange(20, dtype=np.uint8)[:, None, None, None, None], (20, 2, 3, 8, 8)
+    ).copy()
+    g_t = np.round(np.arange(0, 2.0, 1 / 120) * 1e9).astype(np.int64)
+    if gaze_gap_s is not None:
+        g_t = g_t[(g_t < gaze_gap_s[0] * 1e9) | (g_t >= gaze_gap_s[1] * 1e9)]
+    w_t = np.arange(0, 1000, dtype=np.int64) * 2 * MS
+    truth = (j_t >= 500 * MS).astype(np.int8)
+    return EpisodeStreams(
+        episode_uid="synthetic",
+        sha256="00" * 32,
+        global_size=8,
+        frames_t_ns=f_t,
+        frames=frames,
+        joints_t_ns=j_t,
+        state7=state,
+        local_truth=truth,
+        gaze_t_ns=g_t,
+        gaze=np.zeros((len(g_t), 2, 2), np.float32),
+        wrench_t_ns=w_t,
+        wrench=np.repeat(np.arange(1000, dtype=np.float32)[:, None], 12, axis=1),
+        boundaries=[("GraspBottle", 250 * MS), ("GraspCap", 1000 * MS)],
+        end_t_ns=2000 * MS,
+    )
+
+
+def test_steps_take_the_latest_sample_of_every_stream_at_each_control_instant() -> None:
+    table = episode_steps(synthetic_streams(), "GraspBottle", rate_hz=10.0, window=4)
+    # t_k = 0.25 + 0.1 k while t_k + 0.1 <= 1.0 (the next instant must be inside the span)
+    assert table.t_ns.tolist() == [(250 + 100 * k) * MS for k in range(7)]
+    assert np.allclose(table.state7[:, 0], table.t_ns / 1e9)  # the joint sample at exactly t_k
+    assert np.allclose(table.action7[:, 0], 0.1) and np.allclose(table.action7[:, 1:], 0.0)
+    frame_numbers = table.frames[table.frame_index][:, 0, 0, 0, 0]
+    assert frame_numbers.tolist() == [2, 3, 4, 5, 6, 7, 8]  # frame j is captured at 0.1 j + 0.002 s
+    assert table.wrench.shape == (7, 4, 12)
+    assert table.wrench[0, :, 0].tolist() == [122, 123, 124, 125]  # sample i at 2 i ms: the last 4 ≤ 0.25 s
+    assert table.truth.tolist() == [0, 0, 0, 1, 1, 1, 1]
+    assert table.dropped == 0 and table.step.tolist() == list(range(7))
+
+
+def test_the_f_t_window_is_padded_at_the_episode_start_and_stale_streams_drop_steps() -> None:
+    ep = dataclasses.replace(
+        synthetic_streams(), boundaries=[("GraspBottle", 2 * MS), ("GraspCap", 1000 * MS)]
+    )
+    table = episode_steps(ep, "GraspBottle", rate_hz=10.0, window=4)
+    assert table.wrench[0, :, 0].tolist() == [0, 0, 0, 1]  # 2 ms: samples 0 and 1 exist, padded with 0
+    gap = episode_steps(
+        synthetic_streams(gaze_gap_s=(0.5, 0.9)), "GraspBottle", rate_hz=10, window=4, max_age_s=0.2
+    )
+    # no gaze between 0.5 and 0.9 s: at 0.75 and 0.85 s the latest gaze is older than 0.2 s
+    assert [int(t / MS) for t in gap.t_ns] == [250, 350, 450, 550, 650]
+    assert gap.dropped == 2
+    assert episode_steps(synthetic_streams(), "Rotate", rate_hz=10, window=4) is None  # no such span
+
+
+def test_recorded_shards_make_batches_in_the_contract(recorded_home: Path, tmp_path: Path) -> None:
+    home = copy_home(recorded_home, tmp_path / "home")
+    corpus = build_corpus(home, SMOKE, ("GraspBottle", "GraspCap", "Rotate"))
+    records = {r.episode_uid: r for r in episodes_of(home)}
+    assert set(corpus.episodes) == set(records)
+    assert set(corpus.train_uids) | set(corpus.val_uids) == set(records)
+    assert not set(corpus.train_uids) & set(corpus.val_uids) and corpus.val_uids
+    g, f, t = SMOKE.global_size, SMOKE.fovea_size, SMOKE.wrench_window
+    for subtask, ds in corpus.train.items():
+        assert len(ds) > 20
+        item = ds[len(ds) // 2]
+        shapes = {k: tuple(v.shape) for k, v in item.items()}
+        assert shapes == {
+            K.GLOBAL_VIEW: (2, 3, g, g),
+            K.FOVEA: (2, 3, f, f),
+            K.GAZE: (2, 2),
+            K.STATE: (K.STATE_DIM,),
+            K.WRENCH: (t, len(K.WRENCH_CHANNELS)),
+            K.ACTION: (K.ACTION_DIM,),
+            K.PHASE: (),
+        }
+        assert all(v.dtype == torch.float32 for v in item.values())
+        assert item[K.GLOBAL_VIEW].min() >= 0.0 and item[K.GLOBAL_VIEW].max() <= 1.0
+        assert item[K.GLOBAL_VIEW].std() > 0.01  # a real picture, not a blank
+        assert torch.equal(item[K.FOVEA], foveate(item[K.GLOBAL_VIEW][None], item[K.GAZE][None], f)[0])
+        assert item[K.GAZE].abs().max() <= 1.0
+        # normalised on the training split: mean ~0, std ~1 per action dimension that moves
+        a = ds.action
+        assert a.mean(0).abs().max() < 1e-3
+        table = ds.table
+        ns = np.diff(table.t_ns)[np.diff(table.episode) == 0]
+        assert (ns == 100 * MS).all(), f"{subtask}: steps are not at 10 Hz"
+        same = np.diff(table.episode) == 0
+        assert np.allclose(action7(table.state7[:-1], table.state7[1:])[same], table.action7[:-1][same])
+        sources = set(corpus.label_sources[subtask].values())
+        assert sources == {"truth"}  # sim episodes carry ground-truth labels
+    phase = corpus.train["GraspCap"].phase
+    assert 0 < phase.mean() < 1  # both global and local steps
+    prov = corpus.provenance(parent_version="v0001")
+    assert {(s.episode_uid, s.sha256) for s in prov.shards} == {(u, r.sha256) for u, r in records.items()}
+    assert prov.parent_version == "v0001" and prov.profile == "smoke"
+    assert set(corpus.normalization.stats) == {
+        f"{s}/{k}" for s in corpus.train for k in ("state", "action", "wrench")
+    }
+
+
+def test_epochs_read_the_decode_cache_not_the_jpegs(
+    recorded_home: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    home = copy_home(recorded_home, tmp_path / "home")
+    first = build_corpus(home, SMOKE, ("GraspBottle",))
+    for r in episodes_of(home):
+        assert cache_path(home, r.sha256, "smoke").is_file()
+
+    def no_decoding(*_args, **_kwargs):
+        raise AssertionError("decoded a shard although its cache is there")
+
+    monkeypatch.setattr(episode_mod, "read_episode", no_decoding)
+    second = build_corpus(home, SMOKE, ("GraspBottle",))
+    assert torch.equal(first.train["GraspBottle"].frames, second.train["GraspBottle"].frames)
+    assert torch.equal(first.train["GraspBottle"].action, second.train["GraspBottle"].action)
+    record = episodes_of(home)[0]
+    path = cache_path(home, record.sha256, "smoke")
+    assert load_cache(path, record.sha256, SMOKE.global_size) is not None
+    assert load_cache(path, record.sha256, 64) is None  # another image size: rebuilt, not misread
+    assert load_cache(path, "ff" * 32, SMOKE.global_size) is None
+
+
+def test_aborted_episodes_are_left_out_and_a_changed_shard_is_refused(
+    recorded_home: Path, tmp_path: Path
+) -> None:
+    home = copy_home(recorded_home, tmp_path / "home")
+    record = episodes_of(home)[0]
+    with Catalog.open(home) as catalog:
+        catalog.insert(dataclasses.replace(record, episode_uid="ab" * 16, status="aborted", streams={}))
+    assert "ab" * 16 not in {r.episode_uid for r in build_mod.catalog_episodes(home)}
+    shard = home / record.path
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=r"sha256 \w+ is not the catalog.s"):
+        build_corpus(home, SMOKE, ("GraspBottle",), use_cache=False)
+
+
+def test_the_split_is_by_episode_seeded_and_stable_as_episodes_arrive() -> None:
+    uids = [f"{i:032x}" for i in range(200)]
+    train, val = split_episodes(uids, 0.1, seed=0)
+    assert not set(train) & set(val) and len(train) + len(val) == 200
+    assert 20 <= len(val) <= 32  # 10 %, more when the stable core holds more
+    assert split_episodes(uids, 0.1, seed=0) == (train, val)
+    assert split_episodes(uids, 0.1, seed=1)[1] != val
+    core = {u for u in uids if build_mod._unit_hash(0, u) < 0.1}
+    _, more_val = split_episodes([*uids, *(f"{i:032x}" for i in range(200, 260))], 0.1, seed=0)
+    assert core <= set(more_val) and len(more_val) >= 26  # the core never changes sides
+    for n in (2, 4, 16, 20):
+        small_train, small_val = split_episodes(uids[:n], 0.1, seed=0)
+        assert len(small_val) == max(1, round(0.1 * n)) and len(small_train) == n - len(small_val)

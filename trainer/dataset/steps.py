@@ -1,0 +1,146 @@
+"""Aligning an episode's streams at the control rate: one step per 1/rate_hz inside a subtask's span.
+
+Step k of a subtask is the instant t_k = span_start + k / rate_hz (span_start: the pedal event that began
+the subtask). At each instant every stream contributes its latest sample at or before t_k (capture clock):
+the stereo frame, the latest valid gaze, the joint state (the acting arm's calibrated 7-D state), and the
+F/T window = the last `window` wrench samples (both arms, 12 channels; padded with the first sample at the
+episode start). The target is action7(state(t_k), state(t_k + 1/rate_hz)), so a step exists only when
+its successor instant is still inside the span. Instants before every stream has a sample, or where a
+stream's latest sample is older than `max_age_s` (a hole in a recovered shard), are left out and counted.
+
+Steps keep their order; a step's index in its episode's table is what label files and `m2r label mark
+--switch-step` refer to (see trainer.labels.store).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.kinematics.state import action7
+from trainer.dataset.episode import NO_TRUTH, EpisodeStreams
+from trainer.policy_spec import ARMS
+
+ARM_INDEX = {"left": 0, "right": 1}
+
+
+@dataclass
+class StepTable:
+    """Steps of one subtask from one or more episodes, raw (not normalised). N steps, S frames."""
+
+    subtask: str
+    episode_uids: list[str]  # the episodes in the table, in order
+    episode: np.ndarray  # (N,) int32, index into episode_uids
+    step: np.ndarray  # (N,) int32, the step's index within its episode's table
+    t_ns: np.ndarray  # (N,) int64 capture-clock instant
+    frames: np.ndarray  # (S, E, 3, G, G) uint8
+    frame_index: np.ndarray  # (N,) int64 into frames
+    gaze: np.ndarray  # (N, E, 2) float32, normalised
+    state7: np.ndarray  # (N, 7) float64, the acting arm
+    action7: np.ndarray  # (N, 7) float64, Δ state to the next step
+    wrench: np.ndarray  # (N, T, 12) float32
+    truth: np.ndarray  # (N,) int8: sim ground-truth phase (1 local, 0 global), NO_TRUTH when absent
+    dropped: int = 0  # instants left out (a stream not ready or stale)
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    def episode_slice(self, uid: str) -> slice:
+        """The rows of one episode (they are contiguous)."""
+        rows = np.flatnonzero(self.episode == self.episode_uids.index(uid))
+        return slice(int(rows[0]), int(rows[-1]) + 1) if len(rows) else slice(0, 0)
+
+
+def _latest(times: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index of the latest sample at or before each instant (-1: none yet)."""
+    return np.searchsorted(times, t, side="right") - 1
+
+
+def episode_steps(
+    ep: EpisodeStreams, subtask: str, *, rate_hz: float, window: int, max_age_s: float = 0.5
+) -> StepTable | None:
+    """The subtask's steps of one episode, or None when the episode has no such span."""
+    span = ep.spans().get(subtask)
+    if span is None:
+        return None
+    start, end = span
+    dt = round(1e9 / rate_hz)
+    n_grid = max(0, (end - start) // dt)  # t_k + dt <= end  ⇔  k < (end - start) / dt
+    t = start + dt * np.arange(n_grid, dtype=np.int64)
+    j, j_next = _latest(ep.joints_t_ns, t), _latest(ep.joints_t_ns, t + dt)
+    f, g, w = _latest(ep.frames_t_ns, t), _latest(ep.gaze_t_ns, t), _latest(ep.wrench_t_ns, t)
+    max_age = int(max_age_s * 1e9)
+    ok = np.ones(n_grid, dtype=bool)
+    for idx, times in ((j, ep.joints_t_ns), (f, ep.frames_t_ns), (g, ep.gaze_t_ns), (w, ep.wrench_t_ns)):
+        ok &= idx >= 0
+        ok &= (t - times[np.maximum(idx, 0)]) <= max_age if len(times) else False
+    t, j, j_next, f, g, w = (a[ok] for a in (t, j, j_next, f, g, w))
+    arm = ARM_INDEX[ARMS[subtask]]
+    state = ep.state7[j, arm]
+    used, frame_index = np.unique(f, return_inverse=True)
+    win = np.maximum(w[:, None] + np.arange(-window + 1, 1)[None, :], 0)  # (N, T)
+    n = len(t)
+    return StepTable(
+        subtask=subtask,
+        episode_uids=[ep.episode_uid],
+        episode=np.zeros(n, dtype=np.int32),
+        step=np.arange(n, dtype=np.int32),
+        t_ns=t,
+        frames=ep.frames[used],
+        frame_index=frame_index.astype(np.int64).reshape(n),
+        gaze=ep.gaze[g].astype(np.float32),
+        state7=state,
+        action7=action7(state, ep.state7[j_next, arm]) if n else np.zeros((0, 7)),
+        wrench=ep.wrench[win].astype(np.float32),
+        truth=ep.local_truth[j] if n else np.zeros(0, dtype=np.int8),
+        dropped=int(n_grid - n),
+    )
+
+
+def concat(tables: list[StepTable], subtask: str, global_size: int, window: int) -> StepTable:
+    """One table from several episodes' tables (empty ones allowed)."""
+    tables = [tb for tb in tables if len(tb)]
+    if not tables:
+        return StepTable(
+            subtask=subtask,
+            episode_uids=[],
+            episode=np.zeros(0, np.int32),
+            step=np.zeros(0, np.int32),
+            t_ns=np.zeros(0, np.int64),
+            frames=np.zeros((0, 2, 3, global_size, global_size), np.uint8),
+            frame_index=np.zeros(0, np.int64),
+            gaze=np.zeros((0, 2, 2), np.float32),
+            state7=np.zeros((0, 7)),
+            action7=np.zeros((0, 7)),
+            wrench=np.zeros((0, window, 12), np.float32),
+            truth=np.zeros(0, np.int8),
+        )
+    uids: list[str] = []
+    episode, frame_index = [], []
+    frame_offset = 0
+    for tb in tables:
+        episode.append(tb.episode + len(uids))
+        uids.extend(tb.episode_uids)
+        frame_index.append(tb.frame_index + frame_offset)
+        frame_offset += len(tb.frames)
+    cat = np.concatenate
+    return StepTable(
+        subtask=subtask,
+        episode_uids=uids,
+        episode=cat(episode),
+        step=cat([tb.step for tb in tables]),
+        t_ns=cat([tb.t_ns for tb in tables]),
+        frames=cat([tb.frames for tb in tables]),
+        frame_index=cat(frame_index),
+        gaze=cat([tb.gaze for tb in tables]),
+        state7=cat([tb.state7 for tb in tables]),
+        action7=cat([tb.action7 for tb in tables]),
+        wrench=cat([tb.wrench for tb in tables]),
+        truth=cat([tb.truth for tb in tables]),
+        dropped=sum(tb.dropped for tb in tables),
+    )
+
+
+def has_truth(table: StepTable) -> np.ndarray:
+    return table.truth != NO_TRUTH

@@ -1,0 +1,130 @@
+"""A subtask's steps as a torch Dataset in the batch contract (trainer.batch), normalised.
+
+Images stay uint8 in memory (the global views once per stereo frame, the foveae once per step, cropped
+around the recorded gaze) and become float32 in [0, 1] per item; state, action and wrench are normalised
+once at construction with the stats named "<subtask>/state", "<subtask>/action", "<subtask>/wrench".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from services.kinematics.state import encode10
+from trainer import batch as K
+from trainer.dataset.steps import StepTable
+from trainer.networks.foveation import foveate
+from trainer.normalization import Normalization
+
+NORMALISED = (K.STATE, K.ACTION, K.WRENCH)
+_FOVEATE_CHUNK = 512
+
+
+def stat_name(subtask: str, key: str) -> str:
+    """The normalisation stat of `key` for one subtask (trainer.policy reads the same names)."""
+    return f"{subtask}/{key}"
+
+
+def resolve_stat(normalization: Normalization, subtask: str, key: str) -> str:
+    """The subtask's own stat when there is one, else the policy-wide `key` (older versions)."""
+    scoped = stat_name(subtask, key)
+    return scoped if scoped in normalization.stats or key not in normalization.stats else key
+
+
+def fit_normalization(tables: dict[str, StepTable]) -> Normalization:
+    """Per-subtask stats of state (encode10), action and wrench, from (training) tables."""
+    arrays = {}
+    for subtask, table in tables.items():
+        if not len(table):
+            continue
+        arrays[stat_name(subtask, K.STATE)] = encode10(table.state7)
+        arrays[stat_name(subtask, K.ACTION)] = table.action7
+        arrays[stat_name(subtask, K.WRENCH)] = table.wrench.reshape(-1, table.wrench.shape[-1])
+    return Normalization.fit(arrays)
+
+
+class StepDataset(Dataset):
+    """One subtask's steps; `phase` is (N,) float32 (1 local, 0 global), `phase_known` (N,) bool."""
+
+    def __init__(
+        self,
+        table: StepTable,
+        normalization: Normalization,
+        fovea_size: int,
+        phase: np.ndarray | None = None,
+        phase_known: np.ndarray | None = None,
+    ) -> None:
+        n = len(table)
+        self.table = table
+        self.subtask = table.subtask
+        self.normalization = normalization
+        self.fovea_size = fovea_size
+        self.frames = torch.from_numpy(np.ascontiguousarray(table.frames))  # (S, E, 3, G, G) uint8
+        self.frame_index = torch.from_numpy(table.frame_index)
+        self.gaze = torch.from_numpy(np.ascontiguousarray(table.gaze, dtype=np.float32))
+
+        def norm(key: str, x: np.ndarray) -> torch.Tensor:
+            t = torch.as_tensor(np.asarray(x), dtype=torch.float64)
+            return (
+                normalization.normalize(resolve_stat(normalization, self.subtask, key), t)
+                .to(torch.float32)
+                .contiguous()
+            )
+
+        self.state = norm(K.STATE, encode10(table.state7) if n else np.zeros((0, K.STATE_DIM)))
+        self.action = norm(K.ACTION, table.action7 if n else np.zeros((0, K.ACTION_DIM)))
+        self.wrench = norm(K.WRENCH, table.wrench)
+        ph = np.zeros(n, np.float32) if phase is None else np.asarray(phase, np.float32)
+        self.phase = torch.from_numpy(ph.copy())
+        known = np.zeros(n, bool) if phase_known is None else np.asarray(phase_known, bool)
+        self.phase_known = torch.from_numpy(known.copy())
+        self.fovea = self._foveae()
+
+    def _foveae(self) -> torch.Tensor:
+        """(N, E, 3, F, F) uint8 crops around each step's recorded gaze."""
+        n, g = len(self), self.frames.shape[-1]
+        out = torch.empty((n, self.frames.shape[1], 3, self.fovea_size, self.fovea_size), dtype=torch.uint8)
+        if g < self.fovea_size:
+            raise ValueError(f"fovea {self.fovea_size} px is larger than the {g} px global view")
+        for lo in range(0, n, _FOVEATE_CHUNK):
+            hi = min(n, lo + _FOVEATE_CHUNK)
+            out[lo:hi] = foveate(self.frames[self.frame_index[lo:hi]], self.gaze[lo:hi], self.fovea_size)
+        return out
+
+    def renormalized(self, normalization: Normalization) -> StepDataset:
+        """The same steps normalised with other stats (e.g. a parent version's)."""
+        return StepDataset(
+            self.table, normalization, self.fovea_size, self.phase.numpy(), self.phase_known.numpy()
+        )
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {
+            K.GLOBAL_VIEW: self.frames[self.frame_index[i]].to(torch.float32).div_(255.0),
+            K.FOVEA: self.fovea[i].to(torch.float32).div_(255.0),
+            K.GAZE: self.gaze[i],
+            K.STATE: self.state[i],
+            K.WRENCH: self.wrench[i],
+            K.ACTION: self.action[i],
+            K.PHASE: self.phase[i],
+        }
+
+    def zero_motion_loss(self, indices: torch.Tensor | None = None) -> float:
+        """The ℓ2 loss (mean over steps and the 7 action dims, normalised units, as the action nets'
+        loss) of predicting "no motion" (a raw Δ state of 0) for these steps."""
+        a = self.action if indices is None else self.action[indices]
+        if not len(a):
+            return float("nan")
+        zero = self.normalization.normalize(
+            resolve_stat(self.normalization, self.subtask, K.ACTION),
+            torch.zeros(1, K.ACTION_DIM, dtype=torch.float64),
+        ).to(torch.float32)
+        return float(((a - zero) ** 2).mean())
+
+    def mean_action_loss(self, indices: torch.Tensor | None = None) -> float:
+        """The same loss of predicting the training split's mean action (0 in normalised units)."""
+        a = self.action if indices is None else self.action[indices]
+        return float((a**2).mean()) if len(a) else float("nan")

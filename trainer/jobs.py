@@ -1,0 +1,196 @@
+"""One training job from recorded shards to a signed version: what `m2r train` and the retraining service
+(trainer.service) run.
+
+    outcome = run_training(TrainRequest(home, profile="cpu"))      # every rank under torchrun
+    path = publish_outcome(outcome)                                # rank 0 only
+
+The job builds the datasets (trainer.dataset.build), optionally starts from a parent version (fine-tuning:
+the parent's weights for every network whose architecture is unchanged, and its normalisation stats),
+trains every network (trainer.pipeline) with resumable checkpoints under M2R_HOME/runs/<run key>/ (the key
+digests the request and the data, so re-running an interrupted job resumes it; the directory is removed
+once the version is published), and adds the zero-motion baselines to the metrics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from trainer import dist
+from trainer.dataset.build import DEFAULT_RATE_HZ, Corpus, build_corpus
+from trainer.evaluate import baseline_metrics
+from trainer.networks import network_record
+from trainer.normalization import Normalization
+from trainer.pipeline import TrainedPolicy, publish_policy, train_policy
+from trainer.policy_spec import SUBTASKS, SubtaskSpec, subtask_spec
+from trainer.profiles import Profile, get_profile
+from trainer.registry import aliases, signing, store
+
+log = logging.getLogger("m2r.trainer.jobs")
+
+RUNS_DIR = "runs"
+DEFAULT_POLICY = "bottle-cap"
+
+
+@dataclass
+class TrainRequest:
+    home: Path
+    policy: str = DEFAULT_POLICY
+    profile: str = "cpu"
+    subtasks: tuple[str, ...] = SUBTASKS
+    ablation: str = "none"
+    epochs: int | None = None  # None: the profile's
+    seed: int = 0
+    rate_hz: float = DEFAULT_RATE_HZ
+    labels: str = "auto"  # trainer.dataset.build.LABEL_MODES
+    init_from: str = ""  # a version (v0003, latest, promoted) to fine-tune from; "" = from scratch
+    episodes: list[str] | None = None  # only these uids (None: every committed episode)
+    keep_checkpoints: bool = False
+    progress: bool = True
+
+
+@dataclass
+class Parent:
+    version: str
+    weights: dict[str, dict[str, torch.Tensor]]  # compatible networks only
+    normalization: Normalization
+    skipped: list[str] = field(default_factory=list)  # networks trained from scratch (changed or new)
+
+
+@dataclass
+class TrainOutcome:
+    request: TrainRequest
+    profile: Profile
+    corpus: Corpus
+    trained: TrainedPolicy
+    metrics: dict[str, float]
+    parent: Parent | None
+    run_dir: Path
+    elapsed_s: float
+
+
+def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: list[SubtaskSpec]) -> Parent:
+    """The version to fine-tune from: its weights for each network whose kind and config equal what this
+    profile builds (others start fresh), and its normalisation stats."""
+    root = store.models_root(home)
+    version = aliases.resolve(root, policy, name)
+    loaded = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
+    weights, skipped = {}, []
+    for spec in specs:
+        for role, net in spec.build(profile).items():
+            net_name = spec.network_name(role)
+            record = loaded.config["networks"].get(net_name)
+            fresh = network_record(net)
+            if record is not None and {k: record[k] for k in ("kind", "config")} == json.loads(
+                json.dumps(fresh)
+            ):
+                weights[net_name] = loaded.weights[net_name]
+            else:
+                skipped.append(net_name)
+    return Parent(version, weights, Normalization.from_dict(loaded.normalization), skipped)
+
+
+def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str:
+    """A digest of everything that decides the trained weights: request, data, labels, parent."""
+    h = hashlib.sha256()
+    fields = {k: v for k, v in asdict(request).items() if k not in ("home", "progress", "keep_checkpoints")}
+    fields["episodes"] = sorted(corpus.episodes)
+    fields["shards"] = sorted(r.sha256 for r in corpus.episodes.values())
+    fields["parent"] = parent.version if parent else ""
+    h.update(json.dumps(fields, sort_keys=True, default=str).encode())
+    for s in corpus.subtasks:
+        for ds in (corpus.train[s], corpus.val[s]):
+            if ds is not None:
+                h.update(ds.phase.numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def run_training(request: TrainRequest) -> TrainOutcome:
+    """Build the datasets and train (every rank of a torchrun job calls this; rank 0 decodes first)."""
+    t0 = time.perf_counter()
+    home = Path(request.home)
+    overrides = {"epochs": request.epochs} if request.epochs is not None else {}
+    profile = get_profile(request.profile, **overrides)
+    specs = [subtask_spec(s, request.ablation) for s in request.subtasks]
+    env = dist.init()
+    parent = None
+    if request.init_from:
+        parent = load_parent(home, request.policy, request.init_from, profile, specs)
+        if parent.skipped:
+            log.info("fine-tuning from %s; from scratch: %s", parent.version, ", ".join(parent.skipped))
+
+    def build() -> Corpus:
+        return build_corpus(
+            home,
+            profile,
+            request.subtasks,
+            ablation=request.ablation,
+            rate_hz=request.rate_hz,
+            labels=request.labels,
+            seed=request.seed,
+            uids=request.episodes,
+            normalization=parent.normalization if parent else None,
+            progress=request.progress and env.is_main,
+        )
+
+    if env.is_main:  # rank 0 fills the decode cache; the others then read it
+        corpus = build()
+        dist.barrier()
+    else:
+        dist.barrier()
+        corpus = build()
+    run_dir = home / RUNS_DIR / f"{request.policy}-{run_key(request, corpus, parent)}"
+    trained = train_policy(
+        corpus.subtask_data(),
+        profile,
+        ablation=request.ablation,
+        seed=request.seed,
+        checkpoint_root=run_dir,
+        init_from=parent.weights if parent else None,
+        progress=request.progress,
+    )
+    metrics = {**trained.metrics, **baseline_metrics(trained.specs, corpus.subtask_data())}
+    trained.metrics = metrics
+    return TrainOutcome(request, profile, corpus, trained, metrics, parent, run_dir, time.perf_counter() - t0)
+
+
+def publish_outcome(outcome: TrainOutcome) -> Path:
+    """Write the trained policy as a new signed version (rank 0 only); removes the run's checkpoints."""
+    req = outcome.request
+    path = publish_policy(
+        outcome.trained,
+        Path(req.home),
+        req.policy,
+        normalization=outcome.corpus.normalization.to_dict(),
+        provenance=outcome.corpus.provenance(parent_version=outcome.parent.version if outcome.parent else ""),
+        dataset=outcome.corpus.description(req.seed),
+    )
+    if not req.keep_checkpoints:
+        shutil.rmtree(outcome.run_dir, ignore_errors=True)
+    return path
+
+
+def metric_rows(metrics: dict[str, float]) -> list[dict]:
+    """One row per network: its validation (or training) loss next to the baselines, for printing."""
+    rows: dict[str, dict] = {}
+    for key, value in metrics.items():
+        name, _, metric = key.partition("/")
+        rows.setdefault(name, {"network": name})[metric] = value
+    out = []
+    for name, row in rows.items():
+        split = "val" if "val_loss" in row else "train"
+        entry = {"network": name, "split": split, "loss": row.get(f"{split}_loss")}
+        for metric in ("zero_motion_loss", "mean_action_loss", "nll", "accuracy", "bce"):
+            if f"{split}_{metric}" in row:
+                entry[metric] = row[f"{split}_{metric}"]
+        if "best_epoch" in row:
+            entry["best_epoch"] = int(row["best_epoch"])
+        out.append(entry)
+    return out

@@ -1,0 +1,58 @@
+"""Settings of `m2r trainer` (the `[trainer]` section): what to train, when to retrain, when to publish."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from services.common.config import limits
+from services.common.errors import ConfigError
+from services.common.keys import KeySpaceError, check_name
+
+ALL_SUBTASKS = ("GraspBottle", "GraspCap", "Rotate")
+
+
+@dataclass
+class TrainerSettings:
+    # Registry policy the versions belong to (M2R_HOME/models/<policy>/).
+    policy: str = "bottle-cap"
+    # Training profile (trainer/profiles.py): paper is for GPUs, cpu trains in under an hour on 2 cores.
+    profile: Literal["paper", "cpu", "smoke"] = "cpu"
+    # Subtasks of every version (a version holds each one's networks).
+    subtasks: list[str] = field(default_factory=lambda: list(ALL_SUBTASKS))
+    ablation: Literal["none", "no-force", "no-da", "no-gaze"] = "none"
+    # Retrain once at least this many committed episodes are new since the last version and the last
+    # attempt (so a rejected candidate is not retrained on the same data).
+    min_new_episodes: int = field(default=10, metadata=limits(min=1, max=10_000_000))
+    # Start from the last version's weights and normalisation ("finetune") or from fresh networks.
+    init: Literal["finetune", "scratch"] = "finetune"
+    # Never publish a candidate whose validation loss of any network is worse than the last version's,
+    # both scored on today's validation split, by more than this fraction (0.05 = 5 %).
+    max_regression: float = field(default=0.05, metadata=limits(min=0.0, max=1e6))
+    # How often the catalog is checked for new episodes, s.
+    poll_s: float = field(default=60.0, metadata=limits(min=0.05, max=7 * 86_400.0))
+    # Epochs of a retraining (0: the profile's); fine-tuning may use fewer (0: the same as epochs).
+    epochs: int = field(default=0, metadata=limits(min=0, max=100_000))
+    finetune_epochs: int = field(default=0, metadata=limits(min=0, max=100_000))
+    seed: int = field(default=0, metadata=limits(min=0))
+    # Control rate of the training steps, Hz (the robot's policy rate).
+    rate_hz: float = field(default=10.0, metadata=limits(min=0.1, max=1000.0))
+    # Global/local labels: sim ground truth else label files (auto), or only one of them.
+    labels: Literal["auto", "truth", "files"] = "auto"
+    # torch threads for training (0: every core).
+    threads: int = field(default=0, metadata=limits(min=0, max=1024))
+    # Serve every version's files over Zenoh while running (robots fetch from here).
+    serve: bool = True
+
+    def __post_init__(self) -> None:
+        try:
+            check_name("trainer.policy", self.policy)
+        except KeySpaceError as e:
+            raise ConfigError(str(e)) from None
+        if not self.subtasks:
+            raise ConfigError("trainer.subtasks: name at least one subtask")
+        for i, s in enumerate(self.subtasks):
+            if s not in ALL_SUBTASKS:
+                raise ConfigError(f"trainer.subtasks[{i}] = {s!r}: must be one of {', '.join(ALL_SUBTASKS)}")
+        if len(set(self.subtasks)) != len(self.subtasks):
+            raise ConfigError(f"trainer.subtasks: {self.subtasks} names a subtask twice")
