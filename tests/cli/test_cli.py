@@ -44,12 +44,13 @@ def test_services_take_config_and_connect(capsys) -> None:
         assert "--config FILE" in out and "--connect ENDPOINT" in out, cmd.name
 
 
-@pytest.mark.parametrize("cmd", [c for c in cli.COMMANDS if c.module is None], ids=lambda c: c.name)
-def test_unbuilt_subcommands_exit_2_naming_the_missing_capability(cmd, capsys) -> None:
-    assert cli.main([cmd.name]) == cli.EXIT_NOT_BUILT
+def test_an_unbuilt_subcommand_exits_2_naming_the_missing_capability(monkeypatch, capsys) -> None:
+    planned = cli.Command("teleop", "drive the robot by hand", None, "teleoperation (a later issue)")
+    monkeypatch.setattr(cli, "COMMANDS", (*cli.COMMANDS, planned))
+    assert cli.main(["teleop", "--connect", "tcp/127.0.0.1:7447"]) == cli.EXIT_NOT_BUILT
     captured = capsys.readouterr()
     assert captured.out == ""
-    assert "not built yet" in captured.err and cmd.missing in captured.err
+    assert "not built yet" in captured.err and "teleoperation (a later issue)" in captured.err
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
