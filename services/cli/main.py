@@ -37,13 +37,19 @@ COMMANDS: tuple[Command, ...] = (
     Command("ingest", "run the ingest service: validate, dedupe, write MCAP shards", "services.ingest.cli"),
     Command("shards", "list, show and verify recorded shards", "services.ingest.shards_cli", service=False),
     Command("dashboard", "serve the live rerun dashboard", "services.dashboard.cli"),
-    Command("train", "train the paper's networks on recorded shards", None, "the trainer (issue 5)"),
-    Command("trainer", "run the retraining service", None, "the retraining service (issue 5)"),
+    Command("train", "train the paper's networks on recorded shards", "trainer.train_cli", service=False),
+    Command("trainer", "run the retraining service", "trainer.service_cli"),
+    Command(
+        "label",
+        "global/local labels: mark, train the classifier, auto-label, review",
+        "trainer.labels.cli",
+        service=False,
+    ),
     Command(
         "models", "list, show, promote and roll back policy versions", "trainer.registry.cli", service=False
     ),
-    Command("robot", "run the robot agent (MuJoCo twin or UR5)", None, "the robot agent (issue 6)"),
-    Command("eval", "evaluate a policy in the twin", None, "policy evaluation (issue 6)", service=False),
+    Command("robot", "run the robot agent (MuJoCo twin or UR5)", "services.robot.cli"),
+    Command("eval", "evaluate a policy in the twin", "services.robot.eval_cli", service=False),
     Command("calibrate", "fit the master-to-robot calibration", "services.calibration.cli", service=False),
     Command("sim", "the simulated world: demo-check, render", "services.sim.cli", service=False),
     Command("kin", "UR5 forward and inverse kinematics", "services.kinematics.cli", service=False),

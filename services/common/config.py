@@ -29,8 +29,8 @@ SECTIONS: dict[str, str | None] = {
     "master": "services.master.settings:MasterSettings",
     "ingest": "services.ingest.settings:IngestSettings",
     "dashboard": "services.dashboard.settings:DashboardSettings",
-    "trainer": None,
-    "robot": None,
+    "trainer": "trainer.settings:TrainerSettings",
+    "robot": "services.robot.settings:RobotSettings",
     "calibrate": None,
 }
 

@@ -1,0 +1,474 @@
+"""Evaluation in the twin, scored as the paper scores its robot (Sec. "Test setup", Table III, Fig. 8).
+
+    starts = trial_starts(loaded, home, bottle="A", trials=50, seed=0)
+    evaluation = evaluate(loaded, EvalConfig(bottle="A"), starts)
+    evaluation.result          # m2r.v1.EvaluationResult;  to_json() / to_markdown()
+
+Initial poses as in the paper ("reproduced from the initial positions recorded in the randomly sampled
+validation set"): the policy's provenance names its training episodes; the trainer's own seeded 90/10 split
+(trainer.dataset.build.split_episodes, seed 0, the profile's val_fraction) says which were validation;
+the catalog (M2R_HOME/catalog.sqlite) gives their bottle and simulator seed, and a trial with that seed
+starts exactly as that demonstration did (bottle pose, cap torque, home poses: services.sim.rig). Trials
+take those episodes in an order seeded by S, each once before any is used again.
+With no such episodes (no catalog, or a version not trained from the catalog), trial i uses the seed
+EVAL_SEED_BASE + S·100000 + i, whose pose is a uniform draw from the documented region (services/sim/
+layout.py BottleRegion) and which no simulated station ever records.
+
+Each trial: the twin from that start, the runtime (services.robot.runtime) at 10 Hz until the subtask rule
+(services.robot.transitions) says done or a budget runs out; the sim's detectors (services.sim.detectors)
+judge each subtask the moment the robot moves on from it (a subtask never reached fails as "not
+reached"). Success is cumulative, as in the paper: a subtask succeeds in a trial only if it and every
+earlier one did. The cumulative success of the last subtask carries a 95 % Wilson score interval.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from m2r.v1 import robot_pb2
+from services.robot.runtime import EpisodeResult, LoadedPolicy, PolicyRuntime
+from services.robot.transitions import SUBTASK_ENUM, SUBTASKS, TransitionRule
+
+log = logging.getLogger("m2r.robot.eval")
+
+EVAL_SEED_BASE = 1 << 40
+Z95 = 1.959963984540054
+# The paper's Table III (DA-force, 18 trials each): cumulative success per subtask.
+PAPER_CUMULATIVE = {
+    "A": (1.0, 0.944, 0.833),
+    "B": (1.0, 0.944, 0.778),
+    "C": (0.889, 0.778, 0.778),
+}
+PAPER_TRIALS = 18
+
+
+def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion; (0, 1) for no trials."""
+    if trials <= 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def percentiles_ms(values: list[float]) -> tuple[float, float]:
+    if not values:
+        return 0.0, 0.0
+    p50, p99 = np.percentile(values, [50, 99])
+    return float(p50), float(p99)
+
+
+def reason_category(reason: str) -> str:
+    """A failure reason without its measurements, so equal failures count together."""
+    return re.sub(r"-?\d+(?:\.\d+)?", "#", reason)
+
+
+# -- where trials start -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrialStart:
+    seed: int
+    source: str  # "validation" (a validation episode's start) or "region" (a seeded draw)
+    episode_uid: str = ""
+
+
+def validation_starts(model_version, home: Path, bottle: str) -> list[TrialStart]:
+    """The starts of the version's validation episodes of `bottle` that carry a simulator seed."""
+    from services.ingest.catalog import Catalog, CatalogError
+    from trainer.dataset.build import split_episodes
+    from trainer.profiles import PROFILES
+
+    uids = [s.episode_uid for s in model_version.provenance.shards]
+    if not uids:
+        return []
+    profile = PROFILES.get(model_version.provenance.profile)
+    val_fraction = profile.val_fraction if profile is not None else 0.1
+    _, val = split_episodes(uids, val_fraction, 0)
+    try:
+        with Catalog.open_readonly(Path(home)) as catalog:
+            records = [catalog.get(uid) for uid in val]
+    except CatalogError as e:
+        log.info("no catalog to take validation starts from (%s)", e)
+        return []
+    return [
+        TrialStart(int(r.seed), "validation", r.episode_uid)
+        for r in records
+        if r is not None and r.seed is not None and r.bottle.upper() == bottle.upper()
+    ]
+
+
+def trial_starts(model_version, home: Path, bottle: str, trials: int, seed: int) -> list[TrialStart]:
+    starts = validation_starts(model_version, home, bottle) if model_version is not None else []
+    if not starts:
+        return [TrialStart(EVAL_SEED_BASE + seed * 100_000 + i, "region") for i in range(trials)]
+    rng = np.random.default_rng([seed, 6])
+    picks: list[int] = []
+    while len(picks) < trials:  # every start once (in a seeded order) before any is used again
+        picks.extend(int(i) for i in rng.permutation(len(starts)))
+    return [starts[i] for i in picks[:trials]]
+
+
+# -- running trials -----------------------------------------------------------------------------------
+
+
+@dataclass
+class EvalConfig:
+    bottle: str = "A"
+    seed: int = 0
+    rule: TransitionRule = field(default_factory=TransitionRule)
+    control_hz: float = 10.0
+    limits: object = None  # services.robot.safety.SafetyLimits (None: the defaults)
+    record_dir: Path | None = None
+
+
+@dataclass
+class TrialResult:
+    index: int
+    seed: int
+    source: str
+    episode_uid: str
+    success: dict[str, bool]
+    cumulative: dict[str, bool]
+    reasons: dict[str, str]
+    failure: str  # "<subtask>: <reason>" of the first failed subtask, "" when every subtask succeeded
+    outcome: str  # the runtime's: "done", "timeout", ...
+    steps: int
+    transitions: list[dict]
+    cap_angle_deg: float
+    max_tilt_deg: float
+    interventions: dict[str, int]
+
+
+@dataclass
+class Evaluation:
+    result: robot_pb2.EvaluationResult
+    trials: list[TrialResult]
+    step_ms: list[float]
+    profile: str
+    starts_source: str
+    ceiling: dict | None = None
+
+    def to_dict(self) -> dict:
+        from google.protobuf import json_format
+
+        out = json_format.MessageToDict(
+            self.result, preserving_proto_field_name=True, always_print_fields_with_no_presence=True
+        )
+        p50, p99 = percentiles_ms(self.step_ms)
+        out["step_p50_ms"], out["step_p99_ms"] = p50, p99
+        out["profile"] = self.profile
+        out["initial_poses"] = self.starts_source
+        out["trial_results"] = [asdict(t) for t in self.trials]
+        if self.ceiling is not None:
+            out["ceiling"] = self.ceiling
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1)
+
+    def to_markdown(self) -> str:
+        return markdown_table(self)
+
+
+def run_trial(
+    index: int, start: TrialStart, robot, runtime: PolicyRuntime, writer=None
+) -> tuple[TrialResult, EpisodeResult]:
+    """One trial on a connected TwinRobot (`writer`: a RolloutWriter, or None)."""
+    from services.sim.detectors import TaskMonitor
+
+    before = robot.interventions.snapshot()
+    robot.begin_episode(start.seed)
+    monitor = TaskMonitor(robot.world)
+    robot.on_tick = [monitor.update]
+    trial_writer = writer.trial(index, start.seed, robot) if writer is not None else None
+    judged: list[str] = []
+    timed_out: set[str] = set()
+
+    def on_transition(t) -> None:
+        monitor.end(t.ended)
+        judged.append(t.ended)
+        if t.reason == "timeout":
+            timed_out.add(t.ended)
+        if trial_writer is not None:
+            trial_writer.transition(t)
+
+    result = runtime.run_episode(
+        on_step=trial_writer.step if trial_writer is not None else None, on_transition=on_transition
+    )
+    if result.reached in SUBTASKS and result.reached not in judged:
+        monitor.end(result.reached)  # stopped mid-subtask (max steps): judged as it stands
+    robot.on_tick = []
+    o = monitor.outcome
+    cumulative = o.cumulative()
+    reasons = dict(o.reason)
+    for s in timed_out:
+        if not o.success[s]:
+            reasons[s] = f"{reasons[s]} (time budget)"
+    first_fail = next((s for s in SUBTASKS if not o.success[s]), None)
+    failure = f"{first_fail}: {reasons[first_fail]}" if first_fail else ""
+    if trial_writer is not None:
+        trial_writer.finish(all(cumulative.values()))
+    after = robot.interventions.snapshot()
+    return TrialResult(
+        index=index,
+        seed=start.seed,
+        source=start.source,
+        episode_uid=start.episode_uid,
+        success=dict(o.success),
+        cumulative=cumulative,
+        reasons=reasons,
+        failure=failure,
+        outcome=result.outcome,
+        steps=result.steps,
+        transitions=[asdict(t) for t in result.transitions],
+        cap_angle_deg=math.degrees(o.cap_angle_rad),
+        max_tilt_deg=math.degrees(o.max_tilt_rad),
+        interventions={k: v - before.get(k, 0) for k, v in after.items() if v - before.get(k, 0)},
+    ), result
+
+
+def evaluate(
+    loaded: LoadedPolicy,
+    config: EvalConfig,
+    starts: list[TrialStart],
+    *,
+    progress: Callable[[TrialResult], None] | None = None,
+) -> Evaluation:
+    from services.robot.twin import TwinRobot
+
+    writer = None
+    if config.record_dir is not None:
+        from services.robot.record import RolloutWriter
+
+        writer = RolloutWriter(config.record_dir, policy_version=loaded.version, bottle=config.bottle)
+    trials: list[TrialResult] = []
+    inference, steps = [], []
+    try:
+        with TwinRobot(config.bottle, control_hz=config.control_hz, limits=config.limits) as robot:
+            runtime = PolicyRuntime(robot, loaded, rule=config.rule, control_hz=config.control_hz)
+            for i, start in enumerate(starts):
+                trial, run = run_trial(i, start, robot, runtime, writer)
+                trials.append(trial)
+                inference.extend(run.inference_ms)
+                steps.extend(run.step_ms)
+                if progress is not None:
+                    progress(trial)
+    finally:
+        if writer is not None:
+            writer.close()
+    sources = Counter(s.source for s in starts)
+    distinct = len({s.seed for s in starts if s.source == "validation"})
+    how = (
+        f"{sources['validation']} from {distinct} validation episodes of the policy"
+        if sources["validation"]
+        else "seeded draws from the bottle region of services/sim/layout.py"
+    )
+    return Evaluation(
+        result=summarize(loaded.version, config.bottle, loaded.ablation, config.seed, trials, inference),
+        trials=trials,
+        step_ms=steps,
+        profile=loaded.profile,
+        starts_source=how,
+    )
+
+
+def summarize(
+    version: str, bottle: str, ablation: str, seed: int, trials: list[TrialResult], inference_ms: list[float]
+) -> robot_pb2.EvaluationResult:
+    n = len(trials)
+    result = robot_pb2.EvaluationResult(
+        policy_version=version,
+        bottle=bottle,
+        ablation="" if ablation == "none" else ablation,
+        seed=seed,
+        trials=n,
+    )
+    for s in SUBTASKS:
+        result.subtasks.append(
+            robot_pb2.SubtaskResult(
+                subtask=SUBTASK_ENUM[s], successes=sum(t.cumulative[s] for t in trials), trials=n
+            )
+        )
+    wins = sum(t.cumulative[SUBTASKS[-1]] for t in trials)
+    result.cumulative_success = wins / n if n else 0.0
+    result.ci95_low, result.ci95_high = wilson_interval(wins, n)
+    failures = Counter(reason_category(t.failure) for t in trials if t.failure)
+    result.failure_reasons.update(dict(failures))
+    result.inference_p50_ms, result.inference_p99_ms = percentiles_ms(inference_ms)
+    return result
+
+
+# -- the scripted demonstrator's ceiling ----------------------------------------------------------------
+
+
+@dataclass
+class _OracleAction:
+    action7: np.ndarray
+    route: str = "oracle"
+    gaze: np.ndarray | None = None
+    p_local: float | None = None
+
+
+class DemonstrationOracle:
+    """A 'policy' that knows the demonstration of the trial's seed: in each subtask, step k moves to where
+    the demonstrator's acting arm was k + 1 control periods after the pedal began that subtask (its
+    calibrated encoder state, what the networks learn from); in Rotate it goes through the demonstrated
+    strokes again until the subtask rule says the cap is open. The best a network could imitate, indexed
+    by time; it runs through the robot's whole path (clamps, IK, the subtask rule)."""
+
+    def __init__(self, sequences: dict[str, list[np.ndarray]]) -> None:
+        self.sequences = sequences
+        self.steps: dict[str, int] = {}
+
+    def act(self, subtask, global_view, state7, wrench=None) -> _OracleAction:
+        from services.kinematics.state import action7
+
+        k = self.steps.get(subtask, 0)
+        self.steps[subtask] = k + 1
+        seq = self.sequences.get(subtask) or [np.asarray(state7)]
+        if subtask == "Rotate":  # the demonstrator strokes until it sees the cap open: so does the oracle
+            return _OracleAction(action7(state7, seq[(k + 1) % len(seq)]))
+        return _OracleAction(action7(state7, seq[min(k + 1, len(seq) - 1)]))
+
+
+def demonstration_sequences(
+    recording, calibration, robot: str, period_s: float
+) -> dict[str, list[np.ndarray]]:
+    """The acting arm's calibrated state7 every period_s from each subtask's pedal start to the next."""
+    from services.kinematics.fk import fk_tip
+    from services.kinematics.state import state7_from_tip
+    from services.robot.transitions import ACTING_ARM
+
+    starts = [(e.subtask, e.stamp_ns) for e in recording.events if e.kind == "start"]
+    out = {}
+    for i, (subtask, t0) in enumerate(starts):
+        samples = recording.joints[ACTING_ARM[subtask]]
+        stamps = np.array([j.stamp_ns for j in samples])
+        t1 = starts[i + 1][1] if i + 1 < len(starts) else stamps[-1]
+        idx = np.searchsorted(stamps, np.arange(t0, t1, int(period_s * 1e9)))
+        seq = []
+        for j in idx[idx < len(samples)]:
+            js = samples[j]
+            tip = calibration[ACTING_ARM[subtask]].apply(fk_tip(js.q_rad, robot))
+            seq.append(state7_from_tip(tip, js.gripper_m))
+        out[subtask] = seq
+    return out
+
+
+def demonstrator_ceiling(
+    bottle: str,
+    starts: list[TrialStart],
+    config: EvalConfig | None = None,
+    *,
+    calibration_waypoints: int = 40,
+) -> dict:
+    """What imitation could reach at best from these starts, cumulative success per subtask:
+
+    master        the scripted demonstrator itself, on the master rig
+    twin_replay   its demonstrations replayed on the twin through the fitted calibration at 100 Hz
+                  (services.sim.replay: the paper's robot reproducing encoder values)
+    runtime       its demonstrations as a DemonstrationOracle through this robot's runtime at the control
+                  rate: the safety clamps, the IK, the subtask rule (no networks)
+    """
+    from services.robot.twin import TwinRobot
+    from services.sim.calibration_session import calibrate
+    from services.sim.recording import record
+    from services.sim.replay import TwinReplayer
+    from services.sim.rig import RigConfig, SimRig
+
+    config = config or EvalConfig(bottle=bottle)
+    rows: dict[str, list[dict[str, bool]]] = {"master": [], "twin_replay": [], "runtime": []}
+    with (
+        SimRig(RigConfig(bottle=bottle, render=False)) as rig,
+        TwinRobot(bottle, control_hz=config.control_hz, limits=config.limits, render=False) as robot,
+    ):
+        cal = calibrate(rig, calibration_waypoints, seed=0)
+        twin = TwinReplayer(bottle, cal.calibration, rig.config.robot)
+        for i, start in enumerate(starts):
+            recording = record(rig.episode(start.seed), start.seed)
+            rows["master"].append(recording.outcome.cumulative())
+            rows["twin_replay"].append(twin.replay(recording).cumulative())
+            sequences = demonstration_sequences(recording, cal.calibration, rig.config.robot, robot.period_s)
+            oracle = LoadedPolicy("oracle", DemonstrationOracle(sequences), 32, 1, "none", "oracle", {})
+            runtime = PolicyRuntime(robot, oracle, rule=config.rule, control_hz=config.control_hz)
+            rows["runtime"].append(run_trial(i, start, robot, runtime)[0].cumulative)
+    n = max(1, len(starts))
+    out: dict = {"trials": len(starts)}
+    for key, results in rows.items():
+        out[key] = {s: sum(r[s] for r in results) / n for s in SUBTASKS}
+    return out
+
+
+# -- the report ---------------------------------------------------------------------------------------
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def markdown_table(ev: Evaluation) -> str:
+    r = ev.result
+    n = r.trials
+    cum = {SUBTASKS[i]: (s.successes / n if n else 0.0) for i, s in enumerate(r.subtasks)}
+    ablation = r.ablation or "DA-force (full model)"
+    lines = [
+        f"## Evaluation of {r.policy_version} on bottle {r.bottle} ({ablation}), {n} trials, seed {r.seed}",
+        "",
+        "Cumulative success rate per subtask (a subtask counts only if it and every earlier one succeeded).",
+        "",
+        "| Bottle index | GraspBottle | GraspCap | Rotate |",
+        "|---|---|---|---|",
+        f"| {r.bottle} — {r.policy_version}, {n} trials | "
+        + " | ".join(_pct(cum[s]) for s in SUBTASKS)
+        + " |",
+    ]
+    if ev.ceiling is not None:
+        c = ev.ceiling
+        for key, label in (
+            ("runtime", "demonstrations through this runtime"),
+            ("twin_replay", "calibrated replay on the twin"),
+            ("master", "scripted demonstrator"),
+        ):
+            lines.append(
+                f"| {r.bottle} — ceiling: {label}, {c['trials']} trials | "
+                + " | ".join(_pct(c[key][s]) for s in SUBTASKS)
+                + " |"
+            )
+    if r.bottle in PAPER_CUMULATIVE:
+        paper = PAPER_CUMULATIVE[r.bottle]
+        lines.append(
+            f"| {r.bottle} — paper, DA-force, {PAPER_TRIALS} trials | "
+            + " | ".join(_pct(p) for p in paper)
+            + " |"
+        )
+    step50, step99 = percentiles_ms(ev.step_ms)
+    lines += [
+        "",
+        f"**Cumulative success:** {_pct(r.cumulative_success)} "
+        f"(95 % Wilson interval {_pct(r.ci95_low)} – {_pct(r.ci95_high)}).",
+        "",
+        f"**Inference per control step** (Policy.act, profile {ev.profile}): "
+        f"p50 {r.inference_p50_ms:.2f} ms, p99 {r.inference_p99_ms:.2f} ms; whole step with view encoding "
+        f"and safety: p50 {step50:.2f} ms, p99 {step99:.2f} ms.",
+        "",
+        f"**Initial bottle poses:** {ev.starts_source}.",
+        "",
+    ]
+    if r.failure_reasons:
+        lines += ["**Failure reasons** (first failed subtask):", ""]
+        for reason, count in sorted(r.failure_reasons.items(), key=lambda kv: (-kv[1], kv[0])):
+            lines.append(f"- {reason}: {count}")
+        lines.append("")
+    return "\n".join(lines)

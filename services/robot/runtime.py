@@ -1,0 +1,300 @@
+"""The policy runner: the paper's policy structure driving any Robot at a fixed control rate (10 Hz).
+
+One control step, in order:
+
+    observation  robot.observe(): stereo 256² views, joint/tip state, F/T window (robot clock stamps)
+    transition   SubtaskTracker.update (services.robot.transitions): GraspBottle → GraspCap → Rotate → done
+    checks       protective stop → hold and end the episode; an observation older than
+                 max_observation_age_s → hold ("stale_observation")
+    views        each eye JPEG-encoded and decoded to the version's global size exactly as the training
+                 data was (master agent: JPEG q90; trainer.dataset.episode.decode_view), as floats in [0, 1]
+    inference    trainer.policy.Policy.act(subtask, views, state7 of the acting arm, F/T window): per the
+                 version's routing, gaze MDN → fovea crops → GraspBottle: global net; GraspCap: the
+                 classifier picks the global or local net each step; Rotate: the force net on the F/T
+                 window (ablations route otherwise, see trainer.policy_spec)
+    command      target = state7 + Δ (services.kinematics.state.apply_action7) for the acting arm, the other
+                 arm holds; a NaN/inf or wrong-shape Δ → hold ("invalid_action"); a step whose inference
+                 outlasted stall_periods control periods on the robot's clock → hold ("stalled_policy");
+                 robot.act clamps the rest (services.robot.safety)
+    pacing       with a wall period: the next step starts on the monotonic clock's next period boundary
+                 (an overrun is counted and the schedule restarts); without: as fast as the robot steps
+                 (the twin in evaluation; its clock is simulated time)
+
+Inference time (Policy.act alone) and the whole step's time are measured with perf_counter_ns per step.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.kinematics.state import apply_action7
+from services.robot import safety
+from services.robot.robot import EYES, Command, Observation, Robot, Sent
+from services.robot.transitions import ACTING_ARM, SUBTASKS, SubtaskTracker, Transition, TransitionRule
+
+log = logging.getLogger("m2r.robot.runtime")
+
+JPEG_QUALITY = 90  # services.master.encode.JPEG_QUALITY: what the demonstrations' frames went through
+
+
+@dataclass
+class LoadedPolicy:
+    """A verified, loaded version ready to run: the inference chain and what the runtime needs of it."""
+
+    version: str
+    policy: object  # trainer.policy.Policy
+    global_size: int
+    wrench_window: int
+    ablation: str
+    profile: str
+    arms: dict[str, str]  # subtask → acting arm
+    model_version: object = field(repr=False, default=None)  # trainer.registry.store.ModelVersion
+
+    @classmethod
+    def from_model_version(cls, mv, device: str = "cpu") -> LoadedPolicy:
+        """Build the networks of a loaded ModelVersion (ConfigError/RegistryError when it cannot run)."""
+        from services.common.errors import ConfigError
+        from trainer.policy import Policy
+
+        policy = Policy(mv, device=device)
+        config = mv.config
+        missing = [s for s in SUBTASKS if s not in policy.subtasks]
+        if missing:
+            raise ConfigError(f"{mv.path}: version {mv.version} has no policy for {', '.join(missing)}")
+        ablations = {spec.get("ablation", "none") for spec in policy.subtasks.values()}
+        return cls(
+            version=mv.version,
+            policy=policy,
+            global_size=policy.global_size,
+            wrench_window=int(config.get("wrench_window", 0)),
+            ablation=ablations.pop() if len(ablations) == 1 else "mixed",
+            profile=str(config.get("profile", mv.provenance.profile)),
+            arms={s: spec.get("arm", ACTING_ARM[s]) for s, spec in policy.subtasks.items()},
+            model_version=mv,
+        )
+
+
+@dataclass
+class StepRecord:
+    step: int
+    stamp_ns: int  # the observation's
+    subtask: str
+    route: str  # the net that acted ("global", "local", "force", "no_gaze"), "" when none ran
+    p_local: float | None
+    gaze: np.ndarray | None  # (E, 2) normalised image coordinates (trainer.batch), None without gaze
+    action7: np.ndarray | None  # the policy's raw Δ
+    sent: Sent
+    inference_ms: float  # Policy.act
+    step_ms: float  # from the observation to the command sent
+    observation: Observation = field(repr=False)
+    transition: Transition | None = None  # the transition this step's observation triggered
+
+
+@dataclass
+class EpisodeResult:
+    outcome: str  # "done", "timeout", "stopped", "protective_stop", "max_steps"
+    steps: int
+    transitions: list[Transition]
+    reached: str  # the subtask the episode ended in (DONE when finished)
+    inference_ms: list[float]
+    step_ms: list[float]
+    holds: dict[str, int]
+    overruns: int
+
+
+def view_tensor(obs: Observation, size: int, quality: int = JPEG_QUALITY):
+    """(E, 3, size, size) float32 in [0, 1]: each eye through JPEG and the training decoder."""
+    import simplejpeg
+    import torch
+
+    from trainer.dataset.episode import decode_view
+
+    eyes = []
+    for eye in EYES:
+        rgb = np.ascontiguousarray(obs.views[eye])
+        jpeg = simplejpeg.encode_jpeg(rgb, quality=quality, colorspace="RGB")
+        eyes.append(decode_view(jpeg, size))
+    return torch.from_numpy(np.stack(eyes)).float().div_(255.0)
+
+
+class LatencyWindow:
+    """Recent per-step latencies (ms) for the status message; thread-safe for readers."""
+
+    def __init__(self, n: int = 600) -> None:
+        self._values: deque[float] = deque(maxlen=n)
+        self._lock = threading.Lock()
+
+    def add(self, ms: float) -> None:
+        with self._lock:
+            self._values.append(ms)
+
+    def percentiles(self) -> tuple[float, float]:
+        with self._lock:
+            values = list(self._values)
+        if not values:
+            return 0.0, 0.0
+        p50, p99 = np.percentile(values, [50, 99])
+        return float(p50), float(p99)
+
+
+class PolicyRuntime:
+    """Runs episodes of one loaded policy on one robot. Swapping policies is the caller's business,
+    between episodes (`policy` is read once per episode)."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        policy: LoadedPolicy,
+        *,
+        rule: TransitionRule | None = None,
+        control_hz: float = 10.0,
+        wall_period_s: float | None = None,
+        max_steps: int | None = None,
+    ) -> None:
+        self.robot = robot
+        self.policy = policy
+        self.rule = rule or TransitionRule()
+        self.period_s = 1.0 / control_hz
+        self.wall_period_s = wall_period_s  # None: as fast as the robot steps (the twin in evaluation)
+        self.max_steps = max_steps
+        self.latency = LatencyWindow()  # whole steps
+        self.inference = LatencyWindow()  # Policy.act
+        self.subtask = SUBTASKS[0]
+        self.mode = "idle"  # "running", "holding", "protective_stop", "idle"
+        self.hold_reason = ""
+        self.steps_total = 0
+
+    def run_episode(
+        self,
+        *,
+        stop: threading.Event | None = None,
+        on_step: Callable[[StepRecord], None] | None = None,
+        on_transition: Callable[[Transition], None] | None = None,
+    ) -> EpisodeResult:
+        policy, robot = self.policy, self.robot
+        tracker = SubtaskTracker(self.rule, self.period_s)
+        inference, step_times = [], []
+        holds: dict[str, int] = {}
+        overruns = 0
+        outcome = "done"
+        self.mode, self.subtask = "running", tracker.subtask
+        next_ns = time.monotonic_ns()
+        obs = robot.observe()
+        step = 0
+        while True:
+            transition = None
+            if step > 0:
+                transition = tracker.update(obs.state7, obs.gripper_gap_m)
+                if transition is not None:
+                    log.info(
+                        "%s ended (%s) at %.1f s → %s",
+                        transition.ended,
+                        transition.reason,
+                        transition.at_s,
+                        transition.next,
+                    )
+                    if on_transition is not None:
+                        on_transition(transition)
+                    if tracker.done:
+                        outcome = "timeout" if transition.reason == "timeout" else "done"
+                        break
+            self.subtask = subtask = tracker.subtask
+            if stop is not None and stop.is_set():
+                outcome = "stopped"
+                break
+            if self.max_steps is not None and step >= self.max_steps:
+                outcome = "max_steps"
+                break
+            t0 = time.perf_counter_ns()
+            if obs.protective_stop:
+                sent = robot.hold("protective_stop")
+                self._note_hold(holds, "protective_stop")
+                self.mode, self.hold_reason = "protective_stop", obs.fault or "protective stop"
+                log.error("protective stop (%s): episode ended; a person must clear it", obs.fault)
+                outcome = "protective_stop"
+                self._record(on_step, step, obs, subtask, None, sent, 0.0, t0, transition)
+                break
+            action, infer_ms = None, 0.0
+            if safety.is_stale(min(obs.stamp_ns, obs.views_stamp_ns), robot.now_ns(), robot.limits):
+                sent = robot.hold("stale_observation")
+            else:
+                arm = policy.arms.get(subtask, ACTING_ARM[subtask])
+                views = view_tensor(obs, policy.global_size)
+                window = obs.wrench[-policy.wrench_window :] if policy.wrench_window else obs.wrench
+                t1 = time.perf_counter_ns()
+                action = policy.policy.act(subtask, views, obs.state7[arm], window)
+                infer_ms = (time.perf_counter_ns() - t1) / 1e6
+                inference.append(infer_ms)
+                self.inference.add(infer_ms)
+                late = safety.is_stalled(obs.stamp_ns, robot.now_ns(), self.period_s, robot.limits)
+                if safety.invalid_vector(action.action7, (7,)):
+                    sent = robot.hold("invalid_action")
+                elif late:
+                    sent = robot.hold("stalled_policy")
+                else:
+                    target = apply_action7(obs.state7[arm], action.action7)
+                    sent = robot.act(Command({arm: target}))
+            if sent.held:
+                self._note_hold(holds, sent.hold_reason)
+                self.mode, self.hold_reason = "holding", sent.hold_reason
+            else:
+                self.mode, self.hold_reason = "running", ""
+            step_ms = self._record(on_step, step, obs, subtask, action, sent, infer_ms, t0, transition)
+            step_times.append(step_ms)
+            self.latency.add(step_ms)
+            step += 1
+            self.steps_total += 1
+            if self.wall_period_s is not None:
+                next_ns += int(self.wall_period_s * 1e9)
+                wait_ns = next_ns - time.monotonic_ns()
+                if wait_ns > 0:
+                    (stop.wait if stop is not None else time.sleep)(wait_ns / 1e9)
+                else:
+                    overruns += 1
+                    next_ns = time.monotonic_ns()
+            obs = robot.observe()
+        if outcome != "protective_stop":
+            self.mode, self.hold_reason = "idle", ""
+        return EpisodeResult(
+            outcome=outcome,
+            steps=step,
+            transitions=list(tracker.history),
+            reached=tracker.subtask,
+            inference_ms=inference,
+            step_ms=step_times,
+            holds=holds,
+            overruns=overruns,
+        )
+
+    @staticmethod
+    def _note_hold(holds: dict[str, int], reason: str) -> None:
+        holds[reason] = holds.get(reason, 0) + 1
+
+    @staticmethod
+    def _record(on_step, step, obs, subtask, action, sent, infer_ms, t0_ns, transition) -> float:
+        step_ms = (time.perf_counter_ns() - t0_ns) / 1e6
+        if on_step is not None:
+            on_step(
+                StepRecord(
+                    step=step,
+                    stamp_ns=obs.stamp_ns,
+                    subtask=subtask,
+                    route=action.route if action is not None else "",
+                    p_local=action.p_local if action is not None else None,
+                    gaze=action.gaze if action is not None else None,
+                    action7=np.asarray(action.action7) if action is not None else None,
+                    sent=sent,
+                    inference_ms=infer_ms,
+                    step_ms=step_ms,
+                    observation=obs,
+                    transition=transition,
+                )
+            )
+        return step_ms

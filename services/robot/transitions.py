@@ -1,0 +1,143 @@
+"""When the robot moves on to the next subtask: GraspBottle → GraspCap → Rotate → done.
+
+In the demonstrations a foot pedal marks the subtask boundaries; the robot has no pedal, so it decides
+from its own sensors, with the same signals on the twin and the UR5 (no simulator ground truth):
+
+  grasped   the acting arm's gripper is blocked by an object: its commanded opening is at least
+            `squeeze_m` below the measured opening (the fingers were stopped before reaching the command),
+            the measured opening is at least `min_object_m` (not closed on nothing) and has settled (moved
+            at most `settle_m` since the previous step).
+  GraspBottle → GraspCap  the right gripper has been `grasped` for `hold_steps` consecutive steps.
+  GraspCap → Rotate       the left gripper has been `grasped` for `hold_steps` consecutive steps.
+  Rotate → done           the left wrist has turned the cap open by `rotate_done_rad`: the rotation of the
+                          left tip about its own tool axis, summed over the steps in which the left gripper
+                          is `grasped` (a regrasp with the fingers open does not count), in the opening
+                          sense (`open_sign`: the tool z axis points down the bottle, and the cap opens
+                          counter-clockwise seen from above, which is a negative turn about tool z).
+  timeout                 a subtask that runs past its time budget ends the episode (a failure).
+
+The rule is a pure function of consecutive observations (SubtaskTracker.update), tested on its own.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from m2r.v1 import events_pb2
+from services.kinematics.rotations import matrix_from_rpy, rotvec_from_matrix
+
+SUBTASKS: tuple[str, ...] = ("GraspBottle", "GraspCap", "Rotate")
+SUBTASK_ENUM: dict[str, int] = {
+    "GraspBottle": events_pb2.Subtask.SUBTASK_GRASP_BOTTLE,
+    "GraspCap": events_pb2.Subtask.SUBTASK_GRASP_CAP,
+    "Rotate": events_pb2.Subtask.SUBTASK_ROTATE,
+}
+ACTING_ARM: dict[str, str] = {"GraspBottle": "right", "GraspCap": "left", "Rotate": "left"}
+DONE = "done"
+
+
+@dataclass(frozen=True)
+class TransitionRule:
+    # Time budget per subtask, s. The demonstrator needs ~3, ~4 and 3-12 s; the robot turns its wrist at
+    # most 2.5 rad/s (services.robot.safety), slower than the demonstrator's strokes, so Rotate gets more.
+    budget_s: dict[str, float] = field(
+        default_factory=lambda: {"GraspBottle": 12.0, "GraspCap": 20.0, "Rotate": 40.0}
+    )
+    squeeze_m: float = 0.002
+    min_object_m: float = 0.005
+    settle_m: float = 0.0008
+    hold_steps: int = 3
+    # The cap must turn ≥ 90°; the wrist's count misses the turn of the steps where a regrasp settles, so
+    # it asks for more (the twin, the scripted demonstrator's trajectories: 100° ended 1 in 6 too early).
+    rotate_done_rad: float = math.radians(115.0)
+    open_sign: float = -1.0
+
+    def __post_init__(self) -> None:
+        missing = set(SUBTASKS) - set(self.budget_s)
+        if missing:
+            raise ValueError(f"time budgets missing for {sorted(missing)}")
+        if self.hold_steps < 1:
+            raise ValueError("hold_steps must be at least 1")
+
+
+@dataclass(frozen=True)
+class Transition:
+    ended: str  # the subtask that ended
+    next: str  # the next subtask, or DONE
+    reason: str  # "grasped", "rotated", "timeout"
+    at_s: float  # time into the episode
+
+
+def gripper_grasped(
+    command_m: float, gap_m: float, previous_gap_m: float | None, rule: TransitionRule
+) -> bool:
+    """The gripper holds an object (see the module docstring)."""
+    settled = previous_gap_m is not None and abs(gap_m - previous_gap_m) <= rule.settle_m
+    return settled and gap_m >= rule.min_object_m and gap_m - command_m >= rule.squeeze_m
+
+
+def tool_z_turn_rad(rpy_from: np.ndarray, rpy_to: np.ndarray) -> float:
+    """The rotation between two tip orientations projected on the tool z axis, rad (right-handed)."""
+    relative = matrix_from_rpy(rpy_from).T @ matrix_from_rpy(rpy_to)  # in the tool frame
+    return float(rotvec_from_matrix(relative)[2])
+
+
+class SubtaskTracker:
+    """Follows one episode; `update(observation)` once per control step after the command went out."""
+
+    def __init__(self, rule: TransitionRule | None = None, period_s: float = 0.1) -> None:
+        self.rule = rule or TransitionRule()
+        self.period_s = period_s
+        self.subtask = SUBTASKS[0]
+        self.steps = 0  # steps of the episode so far
+        self.subtask_steps = 0
+        self.grasped_steps = 0
+        self.rotated_rad = 0.0
+        self._previous = None  # the previous observation's (gap per arm, left rpy)
+        self.history: list[Transition] = []
+
+    @property
+    def done(self) -> bool:
+        return self.subtask == DONE
+
+    @property
+    def elapsed_s(self) -> float:
+        return self.steps * self.period_s
+
+    def update(self, state7: dict[str, np.ndarray], gap_m: dict[str, float]) -> Transition | None:
+        """Feed the observation after a step (state7 and gripper gaps per arm); the transition it makes."""
+        if self.done:
+            return None
+        rule = self.rule
+        self.steps += 1
+        self.subtask_steps += 1
+        arm = ACTING_ARM[self.subtask]
+        prev = self._previous
+        grasped = gripper_grasped(
+            float(state7[arm][6]), float(gap_m[arm]), None if prev is None else prev[0][arm], rule
+        )
+        self.grasped_steps = self.grasped_steps + 1 if grasped else 0
+        if self.subtask == "Rotate" and grasped and prev is not None:
+            self.rotated_rad += rule.open_sign * tool_z_turn_rad(prev[1], state7["left"][3:6])
+        self._previous = ({a: float(g) for a, g in gap_m.items()}, np.array(state7["left"][3:6]))
+
+        if self.subtask in ("GraspBottle", "GraspCap") and self.grasped_steps >= rule.hold_steps:
+            return self._advance("grasped")
+        if self.subtask == "Rotate" and self.rotated_rad >= rule.rotate_done_rad:
+            return self._advance("rotated")
+        if self.subtask_steps * self.period_s >= rule.budget_s[self.subtask] - 1e-9:
+            return self._advance("timeout", finish=True)
+        return None
+
+    def _advance(self, reason: str, finish: bool = False) -> Transition:
+        i = SUBTASKS.index(self.subtask)
+        nxt = DONE if finish or i + 1 == len(SUBTASKS) else SUBTASKS[i + 1]
+        t = Transition(self.subtask, nxt, reason, self.elapsed_s)
+        self.history.append(t)
+        self.subtask = nxt
+        self.subtask_steps = 0
+        self.grasped_steps = 0
+        return t

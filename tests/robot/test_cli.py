@@ -1,0 +1,90 @@
+"""`m2r robot` as a process: episodes on the twin from the registry, bad configuration, clean stops."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from services.common.config import ConfigError, load_service_config
+from services.robot.settings import RobotSettings
+from tests.conftest import REPO, m2r_command
+from tests.robot.conftest import smoke_version
+
+FAST = """
+[robot]
+pace = 0.0
+episode_pause_s = 0.0
+[robot.transitions]
+grasp_bottle_budget_s = 0.3
+grasp_cap_budget_s = 0.3
+rotate_budget_s = 0.3
+"""
+
+
+def robot_process(home: Path, *args: str, config: str = FAST) -> subprocess.Popen:
+    path = home / "robot.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(config)
+    return subprocess.Popen(
+        m2r_command("robot", "--config", str(path), "--fleet", "test", *args),
+        cwd=REPO,
+        env={**os.environ, "M2R_HOME": str(home)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def test_m2r_robot_runs_episodes_of_the_registrys_latest_version(router, home: Path) -> None:
+    smoke_version(home)
+    proc = robot_process(
+        home, "--backend", "twin", "--policy", "latest", "--episodes", "2", "--connect", router.endpoint
+    )
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    assert "episode 1 (seed 0) with bottle-cap/v0001" in out and "episode 2 (seed 1)" in out
+    assert out.count(": timeout after 3 steps") == 2
+
+
+def test_sigterm_stops_an_agent_waiting_for_its_first_version(router, home: Path) -> None:
+    proc = robot_process(home, "--policy", "promoted", "--connect", router.endpoint)
+    try:
+        deadline = time.monotonic() + 60
+        seen = ""
+        while "waiting" not in seen and time.monotonic() < deadline:
+            seen += proc.stdout.readline()
+        assert "no version of bottle-cap to run yet (promoted): waiting" in seen
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+
+
+@pytest.mark.parametrize(
+    ("text", "named"),
+    [
+        ("[robot]\nbackend = 'sim'\n", "robot.backend"),
+        ("[robot.safety]\nmax_step_m = 1.0\n", "robot.safety.max_step_m"),
+        ("[robot.safety.workspace.left]\nmin_m = [0, 0, 0]\nmax_m = [0, 1, 1]\n", "robot.safety"),
+        ("[robot.ur5]\nservo_hz = 5000\n", "robot.ur5.servo_hz"),
+        ("[robot.ur5.devices.camera]\nwidth_px = 2561\n", "even width"),
+    ],
+)
+def test_bad_robot_settings_are_named(tmp_path: Path, text: str, named: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=named):
+        load_service_config(path, "robot", RobotSettings).service.safety.limits()
+
+
+def test_a_bad_config_exits_2(home: Path) -> None:
+    proc = robot_process(home, config="[robot]\ncontrol_hz = 0\n")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "robot.control_hz" in out

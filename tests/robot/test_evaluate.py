@@ -1,0 +1,161 @@
+"""`m2r eval` on the twin with an untrained smoke policy: valid JSON and Markdown, initial poses from the
+policy's validation episodes, rollouts recorded in the demonstrations' schemas."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+from google.protobuf import json_format
+
+from m2r.v1 import robot_pb2
+from services.ingest.catalog import Catalog, EpisodeRecord
+from services.robot import evaluate as E
+from tests.conftest import REPO, m2r_command
+from tests.robot.conftest import smoke_version
+from trainer.registry import signing, store
+
+
+@pytest.mark.parametrize(
+    ("k", "n", "low", "high"),
+    [(0, 2, 0.0, 0.6576), (15, 18, 0.6078, 0.9416), (40, 50, 0.6696, 0.8875), (50, 50, 0.9287, 1.0)],
+)
+def test_wilson_interval(k: int, n: int, low: float, high: float) -> None:
+    lo, hi = E.wilson_interval(k, n)
+    assert lo == pytest.approx(low, abs=1e-3) and hi == pytest.approx(high, abs=1e-3)
+
+
+def test_failure_reasons_count_together_without_their_numbers() -> None:
+    assert E.reason_category("Rotate: cap turned only 45°") == E.reason_category("Rotate: cap turned only 7°")
+
+
+def run_eval(home: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "M2R_HOME": str(home)}
+    args = ["--policy", "latest", "--trials", "2", "--seed", "3", "--max-seconds", "1"]
+    args += ["--json", str(out / "eval.json"), "--markdown", str(out / "eval.md"), *extra]
+    return subprocess.run(
+        m2r_command("eval", *args),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_m2r_eval_writes_the_result_as_json_and_a_paper_style_table(home: Path, tmp_path: Path) -> None:
+    smoke_version(home)
+    out = tmp_path / "out"
+    done = run_eval(home, out, "--record", str(out / "rollouts"), "--ablation", "none")
+    assert done.returncode == 0, done.stderr
+    data = json.loads((out / "eval.json").read_text())
+    result = json_format.ParseDict(data, robot_pb2.EvaluationResult(), ignore_unknown_fields=True)
+    assert (result.policy_version, result.bottle, result.trials, result.seed) == ("v0001", "A", 2, 3)
+    assert [s.trials for s in result.subtasks] == [2, 2, 2]
+    successes = [s.successes for s in result.subtasks]
+    assert successes == sorted(successes, reverse=True)  # cumulative: never more later than earlier
+    assert result.cumulative_success == successes[-1] / 2
+    assert 0.0 <= result.ci95_low <= result.cumulative_success <= result.ci95_high <= 1.0
+    assert sum(result.failure_reasons.values()) == 2 - successes[-1]
+    assert 0 < result.inference_p50_ms <= result.inference_p99_ms
+    assert len(data["trial_results"]) == 2 and data["initial_poses"].startswith("seeded draws")
+    table = (out / "eval.md").read_text()
+    assert "| Bottle index | GraspBottle | GraspCap | Rotate |" in table
+    assert "paper, DA-force, 18 trials | 100.0 % | 94.4 % | 83.3 %" in table
+    assert "Wilson interval" in table and table.strip() in done.stdout
+
+    # the rollouts: shards in the demos' layout that the trainer's reader decodes, and a rerun recording
+    from services.ingest.shard_reader import read_shard
+    from trainer.dataset.episode import read_episode
+
+    shards = sorted((out / "rollouts" / "shards").glob("*/*.mcap"))
+    assert len(shards) == 2 and (out / "rollouts" / "rollouts.rrd").stat().st_size > 0
+    contents = read_shard(shards[0])
+    assert {s for s, msgs in contents.messages.items() if msgs} == {
+        "joints",
+        "wrench",
+        "gaze",
+        "stereo",
+        "events",
+    }
+    ep = read_episode(shards[0], shards[0].stem, "0" * 64, 32)
+    assert ep.frames.shape[1:] == (2, 3, 32, 32) and len(ep.joints_t_ns) == len(ep.frames_t_ns) == 10
+    assert len(ep.wrench_t_ns) >= 500 and ep.boundaries[0][0] == "GraspBottle"
+
+
+def test_an_ablation_other_than_the_versions_is_refused(home: Path, tmp_path: Path, capsys) -> None:
+    from services.cli.main import main
+
+    smoke_version(home)
+    argv = [
+        "eval",
+        "--home",
+        str(home),
+        "--policy",
+        "1",
+        "--ablation",
+        "no-force",
+        "--json",
+        str(tmp_path / "e.json"),
+    ]
+    assert main(argv) == 2
+    assert "trained with ablation 'none', not 'no-force'" in capsys.readouterr().err
+    assert main([*argv[:4], "v0009", *argv[5:]]) == 2  # no such version
+    assert "has no version v0009" in capsys.readouterr().err
+
+
+def test_trials_start_from_the_policys_validation_episodes(home: Path) -> None:
+    from trainer.dataset.build import split_episodes
+
+    uids = [f"ep{i:04d}" for i in range(40)]
+    with Catalog.open(home) as catalog:
+        for i, uid in enumerate(uids):
+            record = EpisodeRecord(uid, "station-a", "committed", 10, 100, "ab" * 32, f"shards/{uid}.mcap", 1)
+            record.bottle, record.seed = "A", 1000 + i
+            catalog.insert(record)
+    path = smoke_version(home)
+    mv = store.load_version(path, signing.trusted_keys(home / "keys"))
+    mv.provenance.shards = [store.ShardRef(uid, "station-a", "ab" * 32) for uid in uids]
+    _, val = split_episodes(uids, 0.1, 0)
+    starts = E.trial_starts(mv, home, "A", 6, seed=0)
+    assert {s.source for s in starts} == {"validation"}
+    assert {s.episode_uid for s in starts} <= set(val)
+    assert all(s.seed == 1000 + uids.index(s.episode_uid) for s in starts)
+    assert len({s.episode_uid for s in starts}) == min(6, len(val))  # without replacement while they last
+    assert E.trial_starts(mv, home, "A", 6, seed=0) == starts  # seeded
+    assert E.trial_starts(mv, home, "B", 2, seed=0)[0].source == "region"  # no validation episode of B
+
+
+def test_the_table_shows_the_ceiling_rows_next_to_the_papers() -> None:
+    trial = E.TrialResult(
+        0, 1, "region", "", dict.fromkeys(E.SUBTASKS, True), dict.fromkeys(E.SUBTASKS, True),
+        dict.fromkeys(E.SUBTASKS, "ok"), "", "done", 100, [], 95.0, 1.0, {},
+    )  # fmt: skip
+    ev = E.Evaluation(
+        E.summarize("v0007", "B", "no-force", 0, [trial], [2.0, 3.0]), [trial], [4.0], "cpu", "x"
+    )
+    ev.ceiling = {
+        "trials": 1,
+        **{k: dict.fromkeys(E.SUBTASKS, 1.0) for k in ("master", "twin_replay", "runtime")},
+    }
+    table = ev.to_markdown()
+    assert "of v0007 on bottle B (no-force)" in table
+    for label in (
+        "demonstrations through this runtime",
+        "calibrated replay on the twin",
+        "scripted demonstrator",
+    ):
+        assert f"B — ceiling: {label}, 1 trials | 100.0 % | 100.0 % | 100.0 % |" in table
+    assert "B — paper, DA-force, 18 trials | 100.0 % | 94.4 % | 77.8 % |" in table
+
+
+@pytest.mark.slow
+def test_the_demonstrations_through_this_runtime_grasp_bottle_and_cap() -> None:
+    """The subtask rule, the clamps and the twin executing the scripted demonstrator's own trajectories."""
+    starts = E.trial_starts(None, Path("/nonexistent"), "A", 4, 0)
+    ceiling = E.demonstrator_ceiling("A", starts)
+    assert ceiling["master"]["Rotate"] == 1.0 and ceiling["twin_replay"]["Rotate"] == 1.0
+    assert ceiling["runtime"]["GraspBottle"] == 1.0 and ceiling["runtime"]["GraspCap"] >= 0.75

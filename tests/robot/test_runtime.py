@@ -1,0 +1,226 @@
+"""The subtask rule on its own, and the runtime driving a robot through the three subtasks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.kinematics.rotations import matrix_from_rpy, rpy_from_matrix
+from services.robot.runtime import PolicyRuntime
+from services.robot.transitions import (
+    DONE,
+    SubtaskTracker,
+    TransitionRule,
+    gripper_grasped,
+    tool_z_turn_rad,
+)
+from tests.robot.fakes import KinematicRobot, scripted_policy
+
+RULE = TransitionRule()
+DOWN = np.array([math.pi, 0.0, 0.0])  # a tool pointing down (z along −world z)
+
+
+def state(rpy=DOWN, gripper: float = 0.085) -> np.ndarray:
+    return np.array([0.0, 0.0, 0.2, *rpy, gripper])
+
+
+@pytest.mark.parametrize(
+    ("command", "gap", "previous", "grasped"),
+    [
+        (0.060, 0.068, 0.068, True),  # squeezing a bottle, settled
+        (0.060, 0.068, 0.075, False),  # still closing
+        (0.068, 0.068, 0.068, False),  # at its command: nothing in the way
+        (0.000, 0.002, 0.002, False),  # closed on nothing
+        (0.060, 0.068, None, False),  # no previous reading yet
+    ],
+)
+def test_a_grasp_is_a_blocked_settled_gripper(command, gap, previous, grasped) -> None:
+    assert gripper_grasped(command, gap, previous, RULE) is grasped
+
+
+def test_the_opening_turn_of_a_down_pointing_tool_is_negative_about_its_z() -> None:
+    r0 = matrix_from_rpy(DOWN)
+    up = 0.2  # rad counter-clockwise about world z, seen from above: the cap's opening sense
+    r1 = np.array([[math.cos(up), -math.sin(up), 0], [math.sin(up), math.cos(up), 0], [0, 0, 1]]) @ r0
+    assert tool_z_turn_rad(DOWN, rpy_from_matrix(r1)) == pytest.approx(-up)
+    assert RULE.open_sign * tool_z_turn_rad(DOWN, rpy_from_matrix(r1)) > 0
+
+
+def feed(tracker: SubtaskTracker, right_cmd, right_gap, left_cmd, left_gap, left_rpy=DOWN):
+    return tracker.update(
+        {"right": state(gripper=right_cmd), "left": state(left_rpy, left_cmd)},
+        {"right": right_gap, "left": left_gap},
+    )
+
+
+def test_grasps_then_wrist_rotation_walk_through_the_subtasks() -> None:
+    t = SubtaskTracker(RULE, period_s=0.1)
+    for _ in range(5):
+        assert feed(t, 0.085, 0.085, 0.085, 0.085) is None  # open hands: nothing happens
+    trs = [feed(t, 0.060, 0.068, 0.085, 0.085) for _ in range(RULE.hold_steps + 1)]
+    # the first closed reading has no settled predecessor, then hold_steps settled ones
+    assert trs[:-1] == [None] * RULE.hold_steps
+    tr = trs[-1]
+    assert tr is not None and (tr.ended, tr.next, tr.reason) == ("GraspBottle", "GraspCap", "grasped")
+    while (tr := feed(t, 0.060, 0.068, 0.026, 0.030)) is None:
+        pass
+    assert (tr.ended, tr.next) == ("GraspCap", "Rotate")
+    # Rotate: turning with the fingers open does not count; turning while grasped does.
+    rpy = DOWN.copy()
+    turned = 0.0
+    while True:
+        r = np.array([[math.cos(0.1), -math.sin(0.1), 0], [math.sin(0.1), math.cos(0.1), 0], [0, 0, 1]])
+        rpy = rpy_from_matrix(r @ matrix_from_rpy(rpy))
+        turned += 0.1
+        tr = feed(t, 0.060, 0.068, 0.040, 0.040, rpy)  # open: no progress
+        assert tr is None and t.rotated_rad == pytest.approx(0.0, abs=1e-9)
+        if turned > 0.3:
+            break
+    while (tr := feed(t, 0.060, 0.068, 0.026, 0.030, rpy)) is None:
+        r = np.array([[math.cos(0.1), -math.sin(0.1), 0], [math.sin(0.1), math.cos(0.1), 0], [0, 0, 1]])
+        rpy = rpy_from_matrix(r @ matrix_from_rpy(rpy))
+    assert (tr.ended, tr.next, tr.reason) == ("Rotate", DONE, "rotated")
+    assert t.rotated_rad >= RULE.rotate_done_rad and t.done
+
+
+def test_a_subtask_past_its_budget_ends_the_episode() -> None:
+    rule = TransitionRule(budget_s={"GraspBottle": 0.5, "GraspCap": 1.0, "Rotate": 1.0})
+    t = SubtaskTracker(rule, period_s=0.1)
+    trs = [feed(t, 0.085, 0.085, 0.085, 0.085) for _ in range(5)]
+    assert trs[:4] == [None] * 4 and (trs[4].reason, trs[4].next) == ("timeout", DONE)
+    assert feed(t, 0.085, 0.085, 0.085, 0.085) is None and t.done
+
+
+def close_and_turn(subtask: str, state7: np.ndarray, step: int) -> np.ndarray:
+    """A 'policy' that closes the acting gripper, and in Rotate turns the wrist open."""
+    a = np.zeros(7)
+    a[6] = -0.01 if state7[6] > 0.021 else 0.0
+    if subtask == "Rotate":
+        a[6] = 0.0
+        r0 = matrix_from_rpy(state7[3:6])
+        # open sense: negative about the tool's own z
+        c, s = math.cos(-0.12), math.sin(-0.12)
+        r1 = r0 @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        a[3:6] = rpy_from_matrix(r1) - state7[3:6]
+        a[3:6] = (a[3:6] + math.pi) % (2 * math.pi) - math.pi
+    return a
+
+
+def test_the_runtime_switches_subtasks_and_arms_by_the_rule() -> None:
+    robot = KinematicRobot(object_width_m={"right": 0.068, "left": 0.03})
+    policy = scripted_policy(close_and_turn)
+    steps = []
+    with robot:
+        robot.begin_episode(0)
+        runtime = PolicyRuntime(robot, policy)
+        result = runtime.run_episode(on_step=steps.append)
+    assert result.outcome == "done" and result.reached == DONE
+    assert [(t.ended, t.reason) for t in result.transitions] == [
+        ("GraspBottle", "grasped"),
+        ("GraspCap", "grasped"),
+        ("Rotate", "rotated"),
+    ]
+    subtasks = [s.subtask for s in steps]
+    assert subtasks[0] == "GraspBottle" and subtasks[-1] == "Rotate"
+    assert subtasks == sorted(subtasks, key=["GraspBottle", "GraspCap", "Rotate"].index)  # never back
+    # the acting arm moves, the other holds: right gripper closes in GraspBottle, then stays squeezing
+    first_cap = subtasks.index("GraspCap")
+    right_grip = [s.sent.target7["right"][6] for s in steps]
+    assert right_grip[first_cap - 1] < 0.068 and len(set(np.round(right_grip[first_cap:], 9))) == 1
+    assert len(result.inference_ms) == result.steps and all(ms >= 0 for ms in result.inference_ms)
+    assert robot.interventions.total() == 0
+
+
+def test_nan_actions_hold_and_are_counted() -> None:
+    robot = KinematicRobot()
+    policy = scripted_policy(lambda *_: np.full(7, np.nan))
+    with robot:
+        runtime = PolicyRuntime(
+            robot, policy, rule=TransitionRule(budget_s=dict.fromkeys(RULE.budget_s, 0.5))
+        )
+        result = runtime.run_episode()
+    assert result.outcome == "timeout" and result.holds == {"invalid_action": 5}
+    assert robot.interventions["invalid_action"] == 5
+
+
+def test_stale_observations_hold_without_running_the_policy() -> None:
+    robot = KinematicRobot()
+    policy = scripted_policy(lambda *_: np.zeros(7))
+    with robot:
+        robot.stale_by_ns = int(0.5e9)
+        runtime = PolicyRuntime(robot, policy, max_steps=3)
+        result = runtime.run_episode()
+    assert result.outcome == "max_steps" and result.holds == {"stale_observation": 3}
+    assert policy.policy.calls == []
+
+
+def test_a_stalled_policy_holds_position() -> None:
+    robot = KinematicRobot()
+
+    def slow() -> None:
+        robot.clock_ns += int(0.35e9)  # inference outlasts two control periods
+
+    policy = scripted_policy(lambda *_: np.array([0, 0, 0.01, 0, 0, 0, 0]), on_act=slow)
+    with robot:
+        runtime = PolicyRuntime(robot, policy, max_steps=2)
+        result = runtime.run_episode()
+    assert result.holds == {"stalled_policy": 2}
+    assert robot.interventions["stalled_policy"] == 2
+
+
+def test_a_protective_stop_ends_the_episode_holding() -> None:
+    robot = KinematicRobot()
+    policy = scripted_policy(lambda *_: np.zeros(7))
+    with robot:
+        robot.protective = True
+        runtime = PolicyRuntime(robot, policy)
+        result = runtime.run_episode()
+    assert result.outcome == "protective_stop" and runtime.mode == "protective_stop"
+    assert robot.interventions["protective_stop"] == 1 and policy.policy.calls == []
+
+
+def test_the_real_inference_chain_runs_on_the_twin(loaded_smoke) -> None:
+    """The smoke version's networks through trainer.policy.Policy: routes per subtask, gaze reported."""
+    from services.robot.twin import TwinRobot
+
+    steps = []
+    rule = TransitionRule(budget_s={"GraspBottle": 0.3, "GraspCap": 0.3, "Rotate": 0.3})
+    with TwinRobot("A") as robot:
+        robot.begin_episode(5)
+        result = PolicyRuntime(robot, loaded_smoke, rule=rule).run_episode(on_step=steps.append)
+    assert result.outcome == "timeout" and result.steps == 3
+    assert {s.route for s in steps} == {"global"}
+    assert all(s.gaze is not None and s.gaze.shape == (2, 2) for s in steps)
+    assert all(s.action7 is not None and np.all(np.isfinite(s.action7)) for s in steps)
+    assert min(result.inference_ms) > 0
+
+
+@pytest.mark.parametrize(
+    ("ablation", "routes"),
+    [
+        ("no-force", {"GraspBottle": {"global"}, "Rotate": {"global"}}),
+        ("no-da", {"GraspCap": {"global"}}),
+        ("no-gaze", {"GraspBottle": {"no_gaze"}, "GraspCap": {"no_gaze"}, "Rotate": {"no_gaze"}}),
+    ],
+)
+def test_every_ablation_runs_its_own_route(tmp_path, ablation: str, routes: dict) -> None:
+    from services.robot.runtime import LoadedPolicy
+    from tests.robot.conftest import smoke_version
+    from trainer.registry import signing, store
+
+    home = tmp_path / "home"
+    mv = store.load_version(smoke_version(home, ablation=ablation), signing.trusted_keys(home / "keys"))
+    loaded = LoadedPolicy.from_model_version(mv)
+    assert loaded.ablation == ablation
+    robot = KinematicRobot()
+    with robot:
+        for subtask, expected in routes.items():
+            obs = robot.observe()
+            from services.robot.runtime import view_tensor
+
+            views = view_tensor(obs, loaded.global_size)
+            arm = loaded.arms[subtask]
+            action = loaded.policy.act(subtask, views, obs.state7[arm], obs.wrench[-loaded.wrench_window :])
+            assert action.route in expected and action.action7.shape == (7,)

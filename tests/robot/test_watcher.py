@@ -1,0 +1,88 @@
+"""Which version the next episode runs, from the registry: promote and rollback at the next episode,
+fixed versions, and versions that fail verification refused while the current one keeps running."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from services.common.keys import FleetKeys
+from services.robot.watcher import ModelWatcher
+from tests.robot.conftest import POLICY, smoke_version
+from trainer.registry import aliases, signing, store
+
+KEYS = FleetKeys("test")
+
+
+def watcher(home: Path, selector: str, tmp_path: Path) -> ModelWatcher:
+    trusted = signing.trusted_keys(home / "keys")
+    return ModelWatcher(None, KEYS, POLICY, selector, trusted, store.models_root(home), tmp_path / "cache")
+
+
+def corrupt(path: Path, name: str) -> None:
+    os.chmod(path, 0o755)
+    target = path / name
+    os.chmod(target, 0o644)
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    target.write_bytes(bytes(data))
+
+
+def test_promote_and_rollback_take_effect_at_the_next_selection(home: Path, tmp_path: Path) -> None:
+    smoke_version(home)
+    smoke_version(home)
+    root, trusted = store.models_root(home), signing.trusted_keys(home / "keys")
+    w = watcher(home, "promoted", tmp_path)
+    assert w.select() == (None, False)  # nothing promoted yet: nothing to run
+    aliases.promote(root, POLICY, "v0001", trusted)
+    loaded, changed = w.select()
+    assert (loaded.version, changed) == ("v0001", True)
+    assert w.select() == (loaded, False)  # same version: the same loaded networks, no reload
+    aliases.promote(root, POLICY, "v0002", trusted)
+    assert w.select()[0].version == "v0002" and w.counters.swaps == 1
+    aliases.rollback(root, POLICY, trusted)
+    loaded, changed = w.select()
+    assert (loaded.version, changed) == ("v0001", True) and w.counters.swaps == 2
+
+
+def test_latest_follows_the_registry_and_a_fixed_version_stays(home: Path, tmp_path: Path) -> None:
+    smoke_version(home)
+    latest, fixed = watcher(home, "latest", tmp_path), watcher(home, "v0001", tmp_path)
+    assert latest.select()[0].version == "v0001" and fixed.select()[0].version == "v0001"
+    smoke_version(home)
+    assert latest.select()[0].version == "v0002"
+    assert fixed.select() == (fixed.current, False) and fixed.current.version == "v0001"
+
+
+@pytest.mark.parametrize("damaged", ["GraspCap.local.safetensors", "config.json", "manifest.json"])
+def test_a_version_that_does_not_verify_is_refused_and_the_current_keeps_running(
+    home: Path, tmp_path: Path, damaged: str
+) -> None:
+    smoke_version(home)
+    w = watcher(home, "latest", tmp_path)
+    assert w.select()[0].version == "v0001"
+    bad = smoke_version(home)
+    corrupt(bad, damaged)
+    loaded, changed = w.select()
+    assert (loaded.version, changed) == ("v0001", False)
+    assert w.counters.refused_versions == 1 and "v0002" in w.counters.refused
+    assert w.select() == (loaded, False) and w.counters.refused_versions == 1  # not tried again
+    smoke_version(home)  # a good v0003 after the bad one is taken
+    assert w.select()[0].version == "v0003"
+
+
+def test_a_version_signed_by_an_untrusted_key_is_refused(home: Path, tmp_path: Path) -> None:
+    smoke_version(home)
+    stranger = signing.load_or_create_signer(tmp_path / "stranger")
+    w = ModelWatcher(None, KEYS, POLICY, "latest", [stranger.public], store.models_root(home), tmp_path / "c")
+    assert w.select() == (None, False)
+    assert "does not verify" in w.counters.refused["v0001"]
+
+
+def test_a_malformed_version_selector_is_refused_up_front(home: Path, tmp_path: Path) -> None:
+    from trainer.registry.errors import RegistryError
+
+    with pytest.raises(RegistryError, match="not a version name"):
+        watcher(home, "newest", tmp_path)
