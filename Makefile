@@ -13,7 +13,7 @@ GENERATED := proto/.generated
 export MUJOCO_GL ?= egl
 export RERUN_ANALYTICS := false
 
-.PHONY: setup run test test-slow lint format proto clean
+.PHONY: setup run test test-slow lint format proto clean bench bench-quick
 
 setup: $(INSTALLED) $(GENERATED)
 
@@ -47,6 +47,14 @@ test: lint
 
 test-slow: setup
 	$(PY) -m pytest -m slow
+
+# Benchmarks, each beside its baseline in the same run (bench/run.py), written to docs/benchmarks.md;
+# never part of `make test`.
+bench: setup
+	$(PY) -m bench.run
+
+bench-quick: setup
+	$(PY) -m bench.run --quick
 
 clean:
 	rm -rf $(VENV) $(GENERATED) proto/m2r/v1/*_pb2.py* proto/foxglove/*_pb2.py*

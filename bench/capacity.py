@@ -1,0 +1,288 @@
+"""2. Station capacity: how many default-profile stations, paced in real time, one ingest sustains.
+
+Each station replays the recorded master episode (encoders 100 Hz, F/T 500 Hz, gaze 120 Hz, stereo 256²
+JPEG 10 Hz, events) pre-encoded, each message put at its capture offset in real time, episodes back to
+back, speaking the delivery protocol (spool queryable, Acks). One real ingest (production settings)
+takes them all through one router. A point N is sustained when:
+
+    zero loss      every episode committed complete, no duplicates, in the catalog
+    latency        publish→stored p99 < 200 ms (stamped by the station at put, read after the ingest's
+                   store; the message completing an episode includes its commit) and end→Ack p99 < 200 ms
+    bounded RSS    the ingest's peak RSS in the last 40 % of the run ≤ 1.15 × its peak before + 16 MB,
+                   and its inbox never held more than 32 MiB (no backlog building up)
+
+The baseline of this benchmark is the real-time offer itself: the stations' publish lateness says whether
+the load was offered at the rate claimed (the stations share the 2 cores with the ingest here).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from bench.common import Report, Row, Table, bench_args, finish, percentile
+from bench.fleet import run_ingest
+from bench.template import Template, ensure
+
+LAT_P99_MS = 200.0
+QUEUE_MAX = 32 << 20
+PER_PROCESS = 16
+
+
+def point(work: Path, tpl: Path, n: int, episodes: int) -> dict:
+    r = run_ingest(
+        work, tpl, n, episodes, mode="paced", procs=math.ceil(n / PER_PROCESS), probe=True, tag=f"cap{n}"
+    )
+    ing, cat = r["ingest"], r["catalog"]
+    rss = r["rss"]
+    t_end = rss[-1][0] if rss else 0.0
+    before = [b for t, b in rss if t < 0.6 * t_end] or [0]
+    after = [b for t, b in rss if t >= 0.6 * t_end] or [0]
+    rss_ok = max(after) <= 1.15 * max(before) + (16 << 20) and ing["queue_max_bytes"] <= QUEUE_MAX
+    lat = ing["latency_ms"]
+    ack_p99 = percentile(r["ack_latency_ms"], 99)
+    loss_ok = cat["ok"] and cat["complete"] == cat["episodes"] and r["acked"] == r["episodes"]
+    lat_ok = (
+        lat.get("p99", math.inf) < LAT_P99_MS and (ack_p99 if ack_p99 is not None else math.inf) < LAT_P99_MS
+    )
+    return {
+        "n": n,
+        "cpu_ingest": r["cpu"]["ingest"],
+        "cpu_router": r["cpu"]["router"],
+        "cpu_stations": r["cpu"]["stations"],
+        "cpu_others": r["cpu"]["others"],
+        "load1": r["cpu"]["load1"],
+        "lat_p50": lat.get("p50"),
+        "lat_p99": lat.get("p99"),
+        "lat_max": lat.get("max"),
+        "ack_p99": ack_p99,
+        "rss_max_mb": max(b for _, b in rss) / 1e6 if rss else None,
+        "queue_max_mb": ing["queue_max_bytes"] / 1e6,
+        "lost": cat["lost"] + (cat["episodes"] - cat["complete"]),
+        "dups": cat["duplicates"],
+        "gaps": cat["gaps_requested"],
+        "late_p99": r["lateness_p99_ms"],
+        "msgs_per_s": r["messages"] / max(episodes * Template.load(tpl).duration_s, 1e-9),
+        "mb_per_s": r["bytes"] / 1e6 / max(episodes * Template.load(tpl).duration_s, 1e-9),
+        "writer_cpu": ing["threads_cpu_s"].get("writer thread (Python)", 0.0) / max(ing["wall_s"], 1e-9),
+        # CPU per message by thread group (µs): the writer, zenoh-python's callback thread, Zenoh's own
+        "us_writer": 1e6 * ing["threads_cpu_s"].get("writer thread (Python)", 0.0) / max(cat["messages"], 1),
+        "us_callbacks": 1e6
+        * sum(v for k, v in ing["threads_cpu_s"].items() if k.startswith("Zenoh callbacks"))
+        / max(cat["messages"], 1),
+        "us_total": 1e6 * sum(ing["threads_cpu_s"].values()) / max(cat["messages"], 1),
+        "ok": loss_ok and lat_ok and rss_ok,
+        "why": ", ".join(
+            w for w, bad in (("loss", not loss_ok), ("latency", not lat_ok), ("memory", not rss_ok)) if bad
+        ),
+    }
+
+
+def main() -> None:
+    args = bench_args(__doc__.splitlines()[0])
+    report = Report("capacity", "Station capacity of one ingest")
+    report.how = (
+        "N synthetic stations replay the recorded master episode in real time (default rates, stereo 256² "
+        "JPEG, pre-encoded) to one real ingest through one router; each point runs every station for "
+        "whole episodes. Sustained = zero loss (catalog), publish→stored p99 and end→Ack p99 < 200 ms, "
+        "bounded ingest RSS. Stations, router and ingest all share this machine's cores."
+    )
+    tpl = ensure(args.template, args.work)
+    episodes = 2 if args.quick else 3
+    sweep = [4, 8, 16, 32] if args.quick else [4, 8, 16, 24, 32, 40, 48, 64]
+    points = []
+    fails = 0
+    for n in sweep:
+        p = point(args.work, tpl, n, episodes)
+        points.append(p)
+        print(
+            f"[capacity] N={n}: {'sustained' if p['ok'] else 'NOT sustained (' + p['why'] + ')'}; ingest CPU "
+            f"{p['cpu_ingest']:.0f} %, p99 {p['lat_p99'] or 0:.0f} ms, "
+            f"end→Ack p99 {p['ack_p99'] or 0:.0f} ms, "
+            f"RSS {p['rss_max_mb'] or 0:.0f} MB, lost {p['lost']}",
+            flush=True,
+        )
+        fails = 0 if p["ok"] else fails + 1
+        if not args.quick and fails >= 2:
+            break
+    sustained = [p["n"] for p in points if p["ok"]]
+    best = max(sustained) if sustained else 0
+    # The knee: the largest N such that it and every smaller N measured were sustained.
+    knee = 0
+    for p in points:
+        if not p["ok"]:
+            break
+        knee = p["n"]
+    tested = ", ".join(str(p["n"]) for p in points)
+    report.add(
+        Row(
+            "stations sustained (zero loss, p99 < 200 ms, bounded RSS)",
+            knee,
+            f"stations (tested {tested})",
+            target="≥ 32",
+            met=knee >= 32,
+        )
+    )
+    if best != knee:
+        report.note(f"N={best} was sustained but a smaller N was not: the knee is taken as {knee}.")
+    cols = [
+        "stations",
+        "offered msg/s",
+        "offered MB/s",
+        "ingest CPU %",
+        "writer thread %",
+        "router CPU %",
+        "stations CPU %",
+        "neighbours' CPU %",
+        "load avg",
+        "ingest µs/msg",
+        "writer µs/msg",
+        "callbacks µs/msg",
+        "p50 ms",
+        "p99 ms",
+        "end→Ack p99 ms",
+        "RSS max MB",
+        "inbox max MB",
+        "lost",
+        "dups",
+        "gaps refetched",
+        "publisher late p99 ms",
+        "sustained",
+    ]
+    rows = [
+        [
+            p["n"],
+            p["msgs_per_s"],
+            p["mb_per_s"],
+            p["cpu_ingest"],
+            100 * p["writer_cpu"],
+            p["cpu_router"],
+            p["cpu_stations"],
+            p["cpu_others"],
+            p["load1"],
+            p["us_total"],
+            p["us_writer"],
+            p["us_callbacks"],
+            p["lat_p50"],
+            p["lat_p99"],
+            p["ack_p99"],
+            p["rss_max_mb"],
+            p["queue_max_mb"],
+            p["lost"],
+            p["dups"],
+            p["gaps"],
+            p["late_p99"],
+            "yes" if p["ok"] else f"no ({p['why']})",
+        ]
+        for p in points
+    ]
+    report.tables.append(Table("Sweep (each point: every station records whole episodes)", cols, rows))
+    first_bad = next((p for p in points if not p["ok"]), None)
+    if first_bad is not None:
+        fb = first_bad
+        busy = fb["cpu_ingest"] + fb["cpu_router"] + fb["cpu_stations"] + fb["cpu_others"]
+        report.note(
+            f"At N={fb['n']} ({fb['why']}): the ingest used {fb['cpu_ingest']:.0f} % of a core (its writer "
+            f"thread {100 * fb['writer_cpu']:.0f} %), the stations {fb['cpu_stations']:.0f} %, the router "
+            f"{fb['cpu_router']:.0f} % and other users' processes {fb['cpu_others']:.0f} % (load average "
+            f"{fb['load1']:.1f}): {busy:.0f} % of the machine's {100 * _cores()} %. "
+            + (
+                "The cores were full, so the ingest's queue and latency grew with what it was not given."
+                if busy >= 90 * _cores()
+                else "The cores were not full: the ingest's own processing rate is the bound."
+            )
+        )
+    us = sorted(p["us_total"] for p in points)[len(points) // 2]
+    usw = sorted(p["us_writer"] for p in points)[len(points) // 2]
+    usc = sorted(p["us_callbacks"] for p in points)[len(points) // 2]
+    report.note(
+        f"Paced in real time, a message costs the ingest {us:.0f} µs of CPU (median over the sweep; writer "
+        f"thread {usw:.0f} µs, zenoh-python's callback thread {usc:.0f} µs, the rest Zenoh's rx threads)"
+        + _burst_comparison(args.work)
+    )
+    per_station = [(p["cpu_ingest"] / p["n"], 100 * p["writer_cpu"] / p["n"]) for p in points if p["ok"]]
+    if per_station:
+        ing = sorted(x for x, _ in per_station)[len(per_station) // 2]
+        wri = sorted(y for _, y in per_station)[len(per_station) // 2]
+        report.note(
+            f"Cost per station, measured at the sustained points: {ing:.1f} % of a core for the whole ingest "
+            f"process, {wri:.1f} % for its writer thread. The ingest's Python work runs under one GIL, so "
+            f"even with a free core it saturates near {100 / ing:.0f} stations (process) / {100 / wri:.0f} "
+            "(writer thread alone), an extrapolation of the measured per-station cost; on this shared "
+            "2-core machine the stations, the router and the neighbours take the rest."
+        )
+    try:
+        from bench.plot import Panel, draw
+
+        ns = [p["n"] for p in points]
+        img = args.work / "bench_capacity.png"
+        draw(
+            [
+                Panel(
+                    "CPU vs stations",
+                    "stations",
+                    "% of one core",
+                    {
+                        "ingest": (ns, [p["cpu_ingest"] for p in points]),
+                        "router": (ns, [p["cpu_router"] for p in points]),
+                        "stations (all)": (ns, [p["cpu_stations"] for p in points]),
+                        "neighbours": (ns, [p["cpu_others"] for p in points]),
+                    },
+                    logx=True,
+                ),
+                Panel(
+                    "Latency p99 vs stations",
+                    "stations",
+                    "ms (log scale)",
+                    {
+                        "publish->stored": (ns, [p["lat_p99"] for p in points]),
+                        "end->Ack": (ns, [p["ack_p99"] for p in points]),
+                    },
+                    hlines={"target 200 ms": LAT_P99_MS},
+                    logx=True,
+                    logy=True,
+                ),
+                Panel(
+                    "Ingest memory vs stations",
+                    "stations",
+                    "MB",
+                    {
+                        "RSS max": (ns, [p["rss_max_mb"] for p in points]),
+                        "inbox max": (ns, [p["queue_max_mb"] for p in points]),
+                    },
+                    logx=True,
+                ),
+            ],
+            img,
+            title=f"m2r station capacity: one ingest, {_cores()} cores shared with stations and router",
+        )
+        report.images.append(str(img))
+    except Exception as e:  # a plot must not cost the numbers
+        report.note(f"plot not drawn: {e}")
+    finish(report, args)
+
+
+def _burst_comparison(work: Path) -> str:
+    """The same cost under burst load, from the transport benchmark's report in this run (if it ran)."""
+    try:
+        rep = Report.read(work / "transport.report.json")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "."
+    burst = next((r.value for r in rep.rows if r.figure.startswith("receiving-side CPU per message")), None)
+    if not burst:
+        return "."
+    return (
+        f", against {burst:.0f} µs when the same messages arrive in a burst (transport benchmark, this run): "
+        "at real-time rates every sample wakes Zenoh's rx thread, the callback thread and the writer "
+        "thread's condition variable on its own, where a burst amortises those wake-ups over many samples."
+    )
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""3. Shard writing vs the disk: the ingest's MCAP writer against a plain sequential write of the same bytes.
+
+m2r: services.ingest.shard_writer.ShardWriter, as the ingest drives it: one `write` per accepted message
+(decoded beforehand, as validation does), then `finish` (metadata, summary, fsync, rename, directory
+fsync), for several episodes of the recorded master episode. Baseline: the shard files it produced, read
+into memory first, written again with plain 1 MiB `write`s + fsync + close, one file per shard, into
+the same directory. The rate is shard bytes per second; runs alternate so both see the same load.
+"""
+
+from __future__ import annotations
+
+import cProfile
+import os
+import pstats
+import time
+import uuid
+from pathlib import Path
+
+from bench.common import Report, Row, Table, bench_args, finish, paired_row
+from bench.ingest_proc import group_of
+from bench.template import Replayer, Template, ensure
+
+
+def _messages(rep: Replayer, episodes: int):
+    from services.ingest.validate import decode_payload
+
+    out = []
+    for _ in range(episodes):
+        uid = uuid.uuid4().hex
+        msgs = []
+        for i in range(len(rep)):
+            stream, payload = rep.build(i, "disk", uid, time.time_ns())
+            m = decode_payload(stream, payload)
+            msgs.append((stream, payload, m, m.header.seq, m.header.capture_wall_ns))
+        out.append((uid, msgs))
+    return out
+
+
+def write_mcap(directory: Path, episodes, chunk_bytes: int, profiler=None) -> tuple[float, list[Path]]:
+    from services.ingest.shard_writer import ShardWriter, final_path, partial_path
+
+    paths = []
+    t0 = time.perf_counter()
+    if profiler is not None:
+        profiler.enable()
+    for uid, msgs in episodes:
+        w = ShardWriter(partial_path(directory, "disk", uid), chunk_bytes=chunk_bytes)
+        for stream, payload, message, seq, wall in msgs:
+            w.write(stream, payload, message, seq, wall)
+        shard = w.finish({"bench": "disk"}, final_path(directory, "disk", uid))
+        paths.append(shard.path)
+    if profiler is not None:
+        profiler.disable()
+    return time.perf_counter() - t0, paths
+
+
+def write_plain(directory: Path, blobs: list[bytes], block: int = 1 << 20) -> float:
+    directory.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    for blob in blobs:
+        path = directory / f"{uuid.uuid4().hex}.bin"
+        with open(path, "wb", buffering=0) as f:
+            view = memoryview(blob)
+            for lo in range(0, len(blob), block):
+                f.write(view[lo : lo + block])
+            os.fsync(f.fileno())
+    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    args = bench_args(__doc__.splitlines()[0])
+    report = Report("disk", "Shard writing vs the disk")
+    report.how = (
+        "The ingest's ShardWriter (write per message, finish = summary + fsync + rename + dir fsync) on the "
+        "recorded master episode, against a plain 1 MiB-block sequential write + fsync of the very bytes "
+        "it produced, same directory, alternated."
+    )
+    from services.ingest.settings import IngestSettings
+
+    chunk = IngestSettings().chunk_bytes
+    rep = Replayer(Template.load(ensure(args.template, args.work)))
+    n_eps = 6 if args.quick else 20
+    reps = 5 if args.quick else 7
+    episodes = _messages(rep, n_eps)
+    payload = sum(len(m[1]) for _, msgs in episodes for m in msgs)
+    root = args.work / "disk"
+    mcap_t, plain_t, shard_bytes = [], [], 0
+    for r in range(reps):
+        dt, paths = write_mcap(root / f"mcap{r}", episodes, chunk)
+        blobs = [p.read_bytes() for p in paths]
+        shard_bytes = sum(len(b) for b in blobs)
+        mcap_t.append(dt)
+        plain_t.append(write_plain(root / f"plain{r}", blobs))
+        for p in paths:
+            p.unlink()
+    prof = cProfile.Profile()
+    write_mcap(root / "profiled", episodes[:2], chunk, prof)
+    mcap_s, plain_s = sorted(mcap_t)[reps // 2], sorted(plain_t)[reps // 2]
+    report.add(
+        paired_row(
+            "MCAP shard write rate",
+            [shard_bytes / t / 1e6 for t in mcap_t],
+            [shard_bytes / t / 1e6 for t in plain_t],
+            "MB/s",
+            "plain write + fsync",
+            0.80,
+        )
+    )
+    report.add(Row("payload rate through the writer", payload / mcap_s / 1e6, "MB/s of received bytes"))
+    report.add(
+        Row("shard bytes per payload byte", shard_bytes / payload, "(foxglove eye images copy the JPEGs)")
+    )
+    report.tables.append(
+        Table(
+            f"Runs ({n_eps} episodes, {shard_bytes / 1e6:.0f} MB of shards, {payload / 1e6:.0f} MB payload)",
+            ["run", "MCAP s", "plain s", "MCAP MB/s", "plain MB/s"],
+            [
+                [i + 1, m, p, shard_bytes / m / 1e6, shard_bytes / p / 1e6]
+                for i, (m, p) in enumerate(zip(mcap_t, plain_t, strict=True))
+            ],
+        )
+    )
+    st = pstats.Stats(prof)
+    groups: dict[str, float] = {}
+    for (filename, _line, func), (_cc, _nc, tt, _ct, _c) in st.stats.items():
+        g = group_of(filename, func)
+        groups[g] = groups.get(g, 0.0) + tt
+    total = sum(groups.values())
+    top = sorted(groups.items(), key=lambda kv: -kv[1])
+    report.tables.append(
+        Table(
+            "ShardWriter time by component (cProfile, 2 episodes)",
+            ["component", "s", "%"],
+            [[k, v, 100 * v / total] for k, v in top if v / total >= 0.01],
+        )
+    )
+    python_share = sum(v for k, v in groups.items() if "Python" in k or k.startswith("ingest") or "enum" in k)
+    if mcap_s > plain_s / 0.80:
+        report.note(
+            f"The writer is CPU-bound, not disk-bound: {100 * python_share / total:.0f} % of its time is "
+            "Python-level record framing (mcap's Python writer and shard_writer's batching, per message), "
+            f"fsync {100 * groups.get('fsync', 0) / total:.0f} %, file writes "
+            f"{100 * groups.get('file writes', 0) / total:.0f} %; the plain write of the same bytes is "
+            "bound by the page cache and the device."
+        )
+    finish(report, args)
+
+
+if __name__ == "__main__":
+    main()

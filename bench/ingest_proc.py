@@ -1,0 +1,235 @@
+"""The real ingest (services.ingest.service.IngestService, production settings), with measuring hooks.
+
+    python -m bench.ingest_proc --endpoint EP --fleet F --home DIR --out OUT.json [--probe] [--profile]
+
+Nothing of the ingest is replaced; a few methods are wrapped to observe them:
+
+    --probe    Ingestor._store: publish→stored latency of every live message (time.time_ns() after the
+               store minus the capture_wall_ns the station stamped when it put the message; the message
+               that completes an episode includes the commit: finish, fsync, rename, catalog, Ack);
+               Ingestor._commit: commit durations; the inbox's queued bytes every 0.1 s
+    --profile  cProfile on the writer thread (IngestService._writer), grouped by component
+
+Always: CPU time per thread (/proc/self/task/*/stat; Zenoh's Rust threads have names, the Python writer
+thread is told apart by its native id), the ingest's counters, the inbox's backpressure waits.
+Prints "ready" once subscribed; stops (like SIGINT) on "stop" or EOF on stdin, then writes OUT.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import cProfile
+import json
+import logging
+import os
+import pstats
+import sys
+import threading
+import time
+from array import array
+from pathlib import Path
+
+from bench.common import short_func
+from services.common.config import CommonConfig, ServiceConfig, ZenohSettings
+from services.ingest.ingestor import Ingestor
+from services.ingest.service import IngestService
+from services.ingest.settings import IngestSettings
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+# Python-created threads are all "python" in /proc; in this process (main thread idle on stdin) that is
+# zenoh-python's callback dispatch: on_sample's payload.to_bytes() + Inbox.put.
+THREAD_NAMES = {"python": "Zenoh callbacks (Python: to_bytes, Inbox.put)"}
+
+
+def thread_cpu() -> list[tuple[int, str, float]]:
+    out = []
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            base = f"/proc/self/task/{tid}"
+            comm = Path(f"{base}/comm").read_text().strip()
+            stat = Path(f"{base}/stat").read_text()
+            fields = stat[stat.rindex(")") + 2 :].split()
+            out.append((int(tid), comm, (int(fields[11]) + int(fields[12])) / CLK_TCK))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def group_of(filename: str, func: str) -> str:
+    """A component name for a profiled function (see docs/benchmarks.md, the ingest's time)."""
+    f = func.lower()
+    if filename == "~":
+        if "zstd" in f or "compress" in f:
+            return "zstd compression"
+        if "crc32" in f:
+            return "CRC32 (mcap)"
+        if "sha256" in f or "_hashlib" in f or "openssl" in f:
+            return "SHA-256 of the shard"
+        if "fsync" in f:
+            return "fsync"
+        if "write" in f and ("bufferedwriter" in f or "fileio" in f):
+            return "file writes"
+        if "acquire" in f or "wait" in f or "sleep" in f:
+            return "waiting for samples (idle)"
+        if "bytesio" in f or "_struct" in f:
+            return "mcap writer (Python)"
+        if "fromstring" in f or "serializetostring" in f or "parsefromstring" in f or "message" in f:
+            return "protobuf (C: parse/serialize)"
+        if "sqlite" in f or "execute" in f or "commit" in f:
+            return "catalog (SQLite)"
+        return "other builtins"
+    path = filename.replace("\\", "/")
+    if "/services/ingest/" in path:
+        return "ingest: " + path.rsplit("/", 1)[-1].removesuffix(".py")
+    if "/mcap/" in path:
+        return "mcap writer (Python)"
+    if "/google/protobuf/" in path or "_pb2" in path:
+        return "protobuf (Python side)"
+    if path.endswith("threading.py") or path.endswith("queue.py"):
+        return "waiting for samples (idle)"
+    if "/sqlite3/" in path:
+        return "catalog (SQLite)"
+    if path.endswith("/enum.py"):
+        return "enum hashing (shard_writer's CompressionType dict keys)"
+    if "/services/common/" in path:
+        return "common: " + path.rsplit("/", 1)[-1].removesuffix(".py")
+    return "other Python"
+
+
+def profile_summary(prof: cProfile.Profile, top: int = 20) -> dict:
+    st = pstats.Stats(prof)
+    rows = []
+    groups: collections.Counter = collections.Counter()
+    for (filename, line, func), (_cc, nc, tt, ct, _callers) in st.stats.items():
+        groups[group_of(filename, func)] += tt
+        short = "/".join(Path(filename).parts[-2:])
+        rows.append(
+            (tt, ct, nc, f"{short}:{line}({func})" if filename != "~" else short_func(filename, func))
+        )
+    rows.sort(reverse=True)
+    return {
+        "total_s": st.total_tt,
+        "top": [{"function": r[3], "calls": r[2], "tottime_s": r[0], "cumtime_s": r[1]} for r in rows[:top]],
+        "groups": dict(groups.most_common()),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--endpoint", required=True)
+    p.add_argument("--fleet", default="bench")
+    p.add_argument("--home", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--probe", action="store_true")
+    p.add_argument("--profile", action="store_true")
+    args = p.parse_args()
+    logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    latency = array("q")
+    commits: list[float] = []
+    queue_max = [0]
+    in_reply = [False]
+    if args.probe:
+        store, on_reply, commit = Ingestor._store, Ingestor._on_reply, Ingestor._commit
+
+        def _store(self, op, accepted):
+            store(self, op, accepted)
+            if not in_reply[0]:
+                latency.append(time.time_ns() - accepted.capture_wall_ns)
+
+        def _on_reply(self, item):
+            in_reply[0] = True
+            try:
+                on_reply(self, item)
+            finally:
+                in_reply[0] = False
+
+        def _commit(self, op, status, reason=""):
+            t0 = time.perf_counter()
+            try:
+                commit(self, op, status, reason)
+            finally:
+                commits.append(time.perf_counter() - t0)
+
+        Ingestor._store, Ingestor._on_reply, Ingestor._commit = _store, _on_reply, _commit
+    prof = cProfile.Profile() if args.profile else None
+    writer_tid = [0]
+    writer = IngestService._writer
+
+    def _writer(self):
+        writer_tid[0] = threading.get_native_id()
+        if prof is not None:
+            prof.enable()
+        try:
+            writer(self)
+        finally:
+            if prof is not None:
+                prof.disable()
+
+    IngestService._writer = _writer
+
+    cfg = ServiceConfig(
+        CommonConfig(fleet=args.fleet, zenoh=ZenohSettings(connect=[args.endpoint], shared_memory=False)),
+        IngestSettings(),
+    )
+    args.home.mkdir(parents=True, exist_ok=True)
+    service = IngestService(cfg, home=args.home)
+    service.start()
+    stop = threading.Event()
+
+    def watch_queue() -> None:
+        while not stop.wait(0.1):
+            queue_max[0] = max(queue_max[0], service._inbox.queued_bytes)
+
+    watcher = threading.Thread(target=watch_queue, daemon=True)
+    if args.probe:
+        watcher.start()
+    cpu0 = {tid: (comm, cpu) for tid, comm, cpu in thread_cpu()}
+    t0 = time.monotonic()
+    print("ready", flush=True)
+    for line in sys.stdin:
+        if line.strip() == "stop":
+            break
+    wall = time.monotonic() - t0
+    threads = collections.Counter()
+    for tid, comm, cpu in thread_cpu():
+        name = "writer thread (Python)" if tid == writer_tid[0] else THREAD_NAMES.get(comm, comm)
+        threads[name] += cpu - cpu0.get(tid, (comm, 0.0))[1]
+    stop.set()
+    service.stop()
+    snap = service.counters.snapshot()
+    stations = snap.stations.values()
+    out = {
+        "wall_s": wall,
+        "threads_cpu_s": dict(threads.most_common()),
+        "messages_written": sum(s.messages_written for s in stations),
+        "bytes_written": snap.bytes_written,
+        "duplicates_dropped": sum(s.duplicates_dropped for s in stations),
+        "gaps_requested": sum(s.gaps_requested for s in stations),
+        "messages_lost": sum(s.messages_lost for s in stations),
+        "episodes_committed": sum(s.episodes_committed for s in stations),
+        "rejected": dict(snap.rejected),
+        "events": dict(snap.events),
+        "backpressure_waits": service.backpressure_waits,
+        "queue_max_bytes": queue_max[0],
+        "latency_ms": _percentiles(latency),
+        "commit_s": commits,
+        "profile": profile_summary(prof) if prof is not None else None,
+    }
+    args.out.write_text(json.dumps(out))
+    print("stopped", flush=True)
+
+
+def _percentiles(values: array) -> dict:
+    import numpy as np
+
+    if not values:
+        return {"count": 0}
+    a = np.frombuffer(values, dtype=np.int64) / 1e6
+    q = np.percentile(a, [50, 90, 99, 99.9])
+    return {"count": len(a), "p50": q[0], "p90": q[1], "p99": q[2], "p999": q[3], "max": float(a.max())}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,196 @@
+"""4. Training input pipeline: the `cpu` profile's training step fed from the shard cache vs from memory.
+
+Shards: episodes committed by the real ingest (the transport benchmark's, or made here the same way:
+synthetic stations replaying the recorded master episode). The dataset path is trainer.dataset:
+build_corpus decodes every shard once into its cache (M2R_HOME/cache/*.safetensors), a second build reads
+the cache, and the training loop (trainer.loop.train) draws batches from the StepDataset through its
+DataLoader (uint8 → float per item, collate). The baseline is the same loop, the same network and
+initial weights and the same samples, fed from batches already collated as float tensors in memory.
+Data wait = the time the DataLoader alone takes to produce the epoch's batches, over the epoch's time.
+Rates are per CPU-second of the training thread (torch at 1 intra-op thread, no loader workers: all the
+work is on that thread), so the neighbours' load does not skew the pair; wall-clock rates are shown too.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+from bench.common import Report, Row, Table, bench_args, finish, ratio_row, short_func
+from bench.template import ensure
+
+SUBTASKS = ("GraspBottle", "GraspCap", "Rotate")
+
+
+def corpus_home(work: Path, template: Path) -> Path:
+    """A home with committed episodes: the transport benchmark's if it ran in this work dir, else new."""
+    for name in ("home-m2r0", "home-train"):
+        if (work / name / "catalog.sqlite").exists():
+            return work / name
+    from bench.fleet import run_ingest
+
+    r = run_ingest(work, template, 4, 2, mode="burst", tag="train")
+    return Path(r["home"])
+
+
+def main() -> None:
+    args = bench_args(__doc__.splitlines()[0])
+    report = Report("train_input", "Training input pipeline (cpu profile)")
+    report.how = (
+        "trainer.loop.train on one network of the `cpu` profile, one epoch over the same samples: fed by "
+        "the trainer.dataset StepDataset built from the shard cache (DataLoader, per-item uint8→float, "
+        "collate) vs fed by the same batches pre-collated in memory; same initial weights, alternated."
+    )
+    import torch
+    from torch.utils.data import ConcatDataset, DataLoader
+    from torch.utils.data._utils.collate import default_collate
+
+    from trainer.dataset.build import build_corpus
+    from trainer.loop import LoopConfig, train
+    from trainer.policy_spec import subtask_spec
+    from trainer.profiles import get_profile
+
+    # One intra-op thread: the cpu profile's rates are one-thread rates, and on a shared, loaded 2-core
+    # machine OpenMP threads that spin-wait for a busy core make two-thread timings erratic (measured: 10-50×
+    # swings between paired runs).
+    torch.set_num_threads(1)
+    profile = get_profile("cpu")
+    home = corpus_home(args.work, ensure(args.template, args.work))
+    shutil.rmtree(home / "cache", ignore_errors=True)  # the first build decodes every shard
+    t0 = time.perf_counter()
+    build_corpus(home, profile, SUBTASKS, use_cache=True)  # decodes the shards, writes the cache
+    t_build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    corpus = build_corpus(home, profile, SUBTASKS, use_cache=True)  # from the cache
+    t_cached = time.perf_counter() - t0
+    n_eps = len(corpus.episodes)
+    report.add(Row("corpus build from shards (decode + cache write)", t_build, f"s for {n_eps} episodes"))
+    report.add(
+        ratio_row(
+            "corpus build from the cache",
+            n_eps / t_cached,
+            n_eps / t_build,
+            "episodes/s",
+            "from shards",
+            None,
+        )
+    )
+    samples = 1536 if args.quick else 4096
+    reps = 2 if args.quick else 4
+    rows, summary = [], []
+    cases = [("GraspBottle", "gaze"), ("GraspBottle", "global"), ("Rotate", "force")]
+    if args.quick:
+        cases = cases[:2]
+    for subtask, role in cases:
+        ds = corpus.train[subtask]
+        times = max(1, -(-samples // len(ds)))
+        data = ConcatDataset([ds] * times)
+        n = min(samples, len(data))
+        data = torch.utils.data.Subset(data, list(range(n)))
+        g = torch.Generator().manual_seed(0)
+        order = torch.randperm(n, generator=g).tolist()
+        batches = [
+            default_collate([data[j] for j in order[i : i + profile.batch_size]])
+            for i in range(0, n, profile.batch_size)
+        ]
+        spec = subtask_spec(subtask)
+        cfg = LoopConfig(
+            epochs=1,
+            lr=profile.lr,
+            weight_decay=profile.weight_decay,
+            batch_size=profile.batch_size,
+            progress=False,
+            name=f"{subtask}.{role}",
+        )
+        torch.manual_seed(0)
+        init = {k: v.clone() for k, v in spec.build(profile)[role].state_dict().items()}
+
+        def fresh(spec=spec, role=role, init=init):
+            net = spec.build(profile)[role]
+            net.load_state_dict(init)
+            return net
+
+        cache_sps, mem_sps, data_s, wall = [], [], [], {"cache": [], "memory": []}
+        train(fresh(), batches[:4], None, cfg)  # warm-up: the first call pays one-time kernel set-up
+        for rep in range(reps):  # alternated, each path first in turn
+            for path in ("cache", "memory") if rep % 2 == 0 else ("memory", "cache"):
+                feed, out = (data, cache_sps) if path == "cache" else (batches, mem_sps)
+                net = fresh()
+                t0 = time.thread_time()
+                hist = train(net, feed, None, cfg).history[0]
+                out.append(n / (time.thread_time() - t0))
+                wall[path].append(hist["samples_per_s"])
+            t0 = time.thread_time()
+            for _batch in DataLoader(data, batch_size=profile.batch_size, shuffle=True):
+                pass
+            data_s.append(time.thread_time() - t0)
+        med = lambda x: sorted(x)[len(x) // 2]  # noqa: E731
+        c, m, d = med(cache_sps), med(mem_sps), med(data_s)
+        wait = d / (n / c)
+        name = f"{subtask}.{role} ({spec.kind(role)})"
+        report.add(
+            ratio_row(f"{name} samples/s from the cache", c, m, "samples/CPU-s", "in-memory tensors", 0.90)
+        )
+        report.add(Row(f"{name} data wait", 100 * wait, "% of step time", target="< 10 %", met=wait < 0.10))
+        wc, wm = med(wall["cache"]), med(wall["memory"])
+        rows.append([name, n, c, m, c / m, wc, wm, wc / wm, 1e3 * d / (n / profile.batch_size), 100 * wait])
+        summary.append((name, c / m, wait))
+    report.tables.append(
+        Table(
+            f"One epoch per run, batch {profile.batch_size}, torch threads {torch.get_num_threads()}, "
+            f"{n_eps} episodes (the same recorded episode under different ids)",
+            [
+                "network",
+                "samples",
+                "cache samples/CPU-s",
+                "memory samples/CPU-s",
+                "ratio",
+                "cache samples/s (wall)",
+                "memory samples/s (wall)",
+                "ratio (wall)",
+                "data CPU ms/batch",
+                "data wait %",
+            ],
+            rows,
+        )
+    )
+    for name, r, wait in summary:
+        if r < 0.90 or wait >= 0.10:
+            report.note(
+                f"{name}: producing a batch from the StepDataset (per-item indexing, uint8→float, collate) "
+                f"takes {100 * wait:.0f} % of the step; the network's forward/backward is the rest."
+            )
+    for name, r, wait in summary:
+        if r < 0.90 and (1 - r) > wait:
+            report.note(
+                f"{name}: the ratio's shortfall ({100 * (1 - r):.0f} %) exceeds the loader's own time "
+                f"({100 * wait:.0f} %): the rest is what fresh per-step batches cost the step itself (new "
+                "allocations, cold caches), measured as the difference between the two."
+            )
+    if any(r < 0.90 or wait >= 0.10 for _, r, wait in summary):
+        report.note(
+            "DataLoader pass over the StepDataset, cProfile own time: " + _loader_profile(data, profile)
+        )
+    finish(report, args)
+
+
+def _loader_profile(data, profile) -> str:
+    import cProfile
+    import pstats
+
+    from torch.utils.data import DataLoader
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for _batch in DataLoader(data, batch_size=profile.batch_size, shuffle=True):
+        pass
+    prof.disable()
+    st = pstats.Stats(prof)
+    total = st.total_tt
+    rows = sorted(((tt, f) for f, (_cc, _nc, tt, _ct, _c) in st.stats.items()), reverse=True)[:5]
+    return ", ".join(f"{short_func(f[0], f[2])} {100 * tt / total:.0f} %" for tt, f in rows) + "."
+
+
+if __name__ == "__main__":
+    main()

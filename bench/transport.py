@@ -1,0 +1,205 @@
+"""1. Transport ceiling vs ingest goodput: the same stations' bytes to a bare subscriber and to the ingest.
+
+Baseline: synthetic stations (bench/stations.py --raw) burst the template episode's messages (the real
+master's payload mix: encoders, F/T, gaze, stereo 256² JPEG, events) through a real `m2r router` to a bare
+zenoh-python subscriber (bench/raw_sub.py), reliable + BLOCK, shared memory off, all on loopback.
+m2r: the same stations, now speaking the delivery protocol, burst to the real ingest (bench/ingest_proc.py
+= IngestService with production settings), which validates, dedupes, writes MCAP shards, fsyncs, renames,
+catalogues and acks. Goodput = payload bytes of complete committed episodes / (first put → last Ack).
+Loss and duplicates are read back from the catalog. A third run profiles the ingest's writer thread.
+"""
+
+from __future__ import annotations
+
+import statistics
+
+from bench.common import Report, Row, Table, bench_args, finish, paired_row, percentile, ratio_row
+from bench.fleet import run_ingest, run_raw
+from bench.template import Template, ensure
+
+
+def main() -> None:
+    args = bench_args(__doc__.splitlines()[0])
+    report = Report("transport", "Transport ceiling vs ingest goodput")
+    report.how = (
+        "The same synthetic stations (the recorded master episode replayed under new ids) burst their "
+        "messages through one `m2r router` on loopback (TCP, shared memory off, reliable + BLOCK): to a "
+        "bare zenoh-python subscriber (baseline) and to the real ingest (m2r: validate, dedupe, MCAP, fsync, "
+        "catalog, Ack). Rates run from the first put to the last receipt (baseline) or the last Ack (m2r)."
+    )
+    tpl_path = ensure(args.template, args.work)
+    tpl = Template.load(tpl_path)
+    stations = 4
+    reps = 2 if args.quick else 4
+    raw_eps, m2r_eps = (4, 2) if args.quick else (8, 4)
+    raws, m2rs = [], []
+    for rep in range(reps):  # alternated, so both see the same neighbours' load
+        raws.append(run_raw(args.work, tpl_path, stations, raw_eps, tag=f"raw{rep}"))
+        m2rs.append(run_ingest(args.work, tpl_path, stations, m2r_eps, mode="burst", tag=f"m2r{rep}"))
+    prof = run_ingest(args.work, tpl_path, stations, 1, mode="burst", profile=True, tag="profile")
+
+    def med(xs, key):
+        vals = sorted(x[key] for x in xs)
+        return vals[len(vals) // 2]
+
+    raw_m = statistics.median(r["msgs_per_s"] for r in raws)
+    report.add(
+        paired_row(
+            "ingest goodput, bytes/s",
+            [m["bytes_per_s"] / 1e6 for m in m2rs],
+            [r["bytes_per_s"] / 1e6 for r in raws],
+            "MB/s",
+            "raw zenoh",
+            0.70,
+        )
+    )
+    report.add(
+        paired_row(
+            "ingest goodput, messages/s",
+            [m["msgs_per_s"] / 1e3 for m in m2rs],
+            [r["msgs_per_s"] / 1e3 for r in raws],
+            "k msg/s",
+            "raw zenoh",
+            0.50,
+        )
+    )
+    lost = sum(m["catalog"]["lost"] for m in m2rs)
+    dups = sum(m["catalog"]["duplicates"] for m in m2rs)
+    missing = sum(m["catalog"]["episodes"] - m["catalog"]["complete"] for m in m2rs)
+    gaps = sum(m["catalog"]["gaps_requested"] for m in m2rs)
+    episodes = sum(m["catalog"]["episodes"] for m in m2rs)
+    report.add(
+        Row(
+            "loss / duplicates in the catalog",
+            lost + dups + missing,
+            f"(lost {lost}, duplicates {dups}, incomplete {missing} of {episodes} episodes; "
+            f"gaps refetched {gaps})",
+            target="0",
+            met=lost + dups + missing == 0,
+        )
+    )
+    raw_lost = sum(r["expected"] - r["messages"] for r in raws)
+    report.add(Row("baseline messages not received", raw_lost, "", target="0", met=raw_lost == 0))
+
+    cols = ["run", "MB/s", "k msg/s", "s", "messages", "CPU % sub/ingest", "CPU % router", "CPU % stations"]
+    rows = []
+    for i, (r, m) in enumerate(zip(raws, m2rs, strict=True)):
+        rows.append(
+            [
+                f"raw zenoh #{i + 1}",
+                r["bytes_per_s"] / 1e6,
+                r["msgs_per_s"] / 1e3,
+                r["seconds"],
+                r["messages"],
+                r["cpu"]["sub"],
+                r["cpu"]["router"],
+                r["cpu"]["stations"],
+            ]
+        )
+        rows.append(
+            [
+                f"m2r ingest #{i + 1}",
+                m["bytes_per_s"] / 1e6,
+                m["msgs_per_s"] / 1e3,
+                m["seconds"],
+                m["catalog"]["messages"],
+                m["cpu"]["ingest"],
+                m["cpu"]["router"],
+                m["cpu"]["stations"],
+            ]
+        )
+    report.tables.append(Table("Runs (payload mix of one station: " + mix(tpl) + ")", cols, rows))
+
+    # Where the ingest's time goes: threads, then the writer thread's profile.
+    ing = m2rs[len(m2rs) // 2]["ingest"]
+    threads = ing["threads_cpu_s"]
+    writer_cpu = threads.get("writer thread (Python)", 0.0)
+    busy = m2rs[len(m2rs) // 2]["seconds"]
+    total_cpu = sum(threads.values())
+    msgs = m2rs[len(m2rs) // 2]["catalog"]["messages"]
+    report.tables.append(
+        Table(
+            f"Ingest CPU by thread (unprofiled run, {busy:.2f} s first put → last Ack)",
+            ["thread", "CPU s", "% of the run", "µs per message"],
+            [
+                [name, cpu, 100 * cpu / busy, 1e6 * cpu / max(msgs, 1)]
+                for name, cpu in threads.items()
+                if cpu > 0
+            ],
+        )
+    )
+    p = prof["ingest"]["profile"]
+    groups = {k: v for k, v in p["groups"].items() if not k.startswith("waiting")}
+    work_s = sum(groups.values())
+    report.tables.append(
+        Table(
+            "Writer thread, cProfile by component (idle waits left out)",
+            ["component", "s", "% of busy time"],
+            [[k, v, 100 * v / work_s] for k, v in groups.items() if v / work_s >= 0.005],
+        )
+    )
+    report.tables.append(
+        Table(
+            "Writer thread, top functions by own time (cProfile)",
+            ["function", "calls", "own s", "cumulative s"],
+            [
+                [t["function"], t["calls"], t["tottime_s"], t["cumtime_s"]]
+                for t in p["top"]
+                if not t["function"].endswith(".acquire")
+            ][:12],
+        )
+    )
+    per_msg_us = 1e6 * writer_cpu / max(msgs, 1)
+    ceiling = 1e6 / per_msg_us if per_msg_us else 0.0
+    report.note(
+        f"The ingest's writer thread used {writer_cpu:.2f} s CPU for {msgs} messages "
+        f"({per_msg_us:.1f} µs each, {100 * writer_cpu / busy:.0f} % of the run's wall time; "
+        f"all ingest threads {total_cpu:.2f} s): one Python thread does validate + decode + dedupe + MCAP "
+        f"for every message under the GIL, so it caps the ingest near {ceiling / 1e3:.0f} k msg/s on an idle "
+        f"core, whatever the transport does. The raw subscriber only takes the bytes "
+        f"({1e6 * raws[0]['cpu']['sub'] / 100 * raws[0]['seconds'] / max(raws[0]['messages'], 1):.1f} µs "
+        f"CPU per message)."
+    )
+    # CPU-normalised: what each receiving side spends per message, independent of how much CPU the shared
+    # machine happened to give it during its run.
+    raw_mid = raws[len(raws) // 2]
+    raw_cpu_us = 1e6 * raw_mid["cpu"]["sub"] / 100 * raw_mid["seconds"] / max(raw_mid["messages"], 1)
+    ing_cpu_us = 1e6 * total_cpu / max(msgs, 1)
+    report.add(
+        Row(
+            "receiving-side CPU per message (ingest, all threads)",
+            ing_cpu_us,
+            "µs",
+            raw_cpu_us,
+            "raw subscriber",
+            raw_cpu_us / ing_cpu_us if ing_cpu_us else None,
+        )
+    )
+    report.add(
+        ratio_row(
+            "goodput ceiling with a whole core for the writer thread (1 / its CPU per message)",
+            ceiling / 1e3,
+            raw_m / 1e3,
+            "k msg/s",
+            "raw zenoh (measured)",
+            None,
+        )
+    )
+    top3 = ", ".join(f"{k} {100 * v / work_s:.0f} %" for k, v in list(groups.items())[:3])
+    report.note(f"Profiled writer thread, largest components: {top3} (profiling inflates Python-side costs).")
+    acks = [x for m in m2rs for x in m["ack_latency_ms"]]
+    report.add(Row("end event → Ack under burst load, p50", percentile(acks, 50), "ms"))
+    finish(report, args)
+
+
+def mix(tpl) -> str:
+    counts, sizes = tpl.counts(), tpl.bytes_by_stream()
+    per_s = tpl.payload_bytes / tpl.duration_s
+    streams = ", ".join(
+        f"{s} {counts[s] / tpl.duration_s:.3g}/s × {sizes[s] / counts[s]:.0f} B" for s in counts
+    )
+    return f"{streams}; {per_s / 1e3:.0f} kB/s, {len(tpl.messages) / tpl.duration_s:.0f} msg/s"
+
+
+if __name__ == "__main__":
+    main()
