@@ -13,7 +13,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--episodes", type=int, metavar="N", help="episodes per master (default: until Ctrl-C)"
     )
-    parser.add_argument("--exit-when-done", action="store_true", help="with --episodes: exit once all are in")
+    parser.add_argument(
+        "--exit-when-done",
+        action="store_true",
+        help="with --episodes: once all are in, train a policy, evaluate it in the twin, print the table",
+    )
+    parser.add_argument(
+        "--profile", choices=("cpu", "smoke", "paper"), default="cpu", help="--exit-when-done"
+    )
+    parser.add_argument(
+        "--trials", type=int, default=10, help="--exit-when-done: evaluation trials (default 10)"
+    )
+    parser.add_argument(
+        "--no-learning", action="store_true", help="continuous runs: no trainer service and no robot agent"
+    )
     parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
     parser.add_argument("--bottle", choices=("A", "B", "C"), default="A")
     parser.add_argument("--pace", type=float, default=1.0, help="sim time × real time (0: flat out)")
@@ -48,5 +61,9 @@ def run(args: argparse.Namespace) -> int:
         dashboard=not args.no_dashboard,
         fleet=args.fleet or "local",
         calibration=args.calibration or "",
+        learning=not args.no_learning,
+        exit_when_done=args.exit_when_done,
+        profile=args.profile,
+        trials=args.trials,
     )
     return run_up(opts, stop)

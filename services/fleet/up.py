@@ -1,4 +1,8 @@
-"""Bring the local fleet up: a router, the ingest, the dashboard and N simulated master stations.
+"""Bring the local fleet up: a router, the ingest, the dashboard, N simulated master stations, the
+trainer service and the robot agent on the twin following the latest policy.
+
+A bounded run (`--episodes N --exit-when-done`) records N episodes per master, then trains a policy
+(`m2r train`), evaluates it in the twin (`m2r eval`), prints the success table and exits.
 
 Each service is a separate process started with the same `m2r` command a lab would run on separate
 machines, connected to the router on loopback; their logs go to M2R_HOME/logs/. Ctrl-C stops the
@@ -33,6 +37,10 @@ class UpOptions:
     dashboard: bool = True
     fleet: str = "local"
     calibration: str = ""  # artifact every station applies (m2r calibrate); empty: uncalibrated
+    learning: bool = True  # continuous runs: the trainer service and the robot agent
+    exit_when_done: bool = False  # bounded runs: then train, evaluate, print the table, exit
+    profile: str = "cpu"
+    trials: int = 10
 
 
 def _services(opts: UpOptions, endpoint: str) -> tuple[Child, list[Child], list[Child]]:
@@ -51,7 +59,37 @@ def _services(opts: UpOptions, endpoint: str) -> tuple[Child, list[Child], list[
         if opts.calibration:
             args += ["--calibration", opts.calibration]
         masters.append(Child(f"station-{i}", args, logs / f"station-{i}.log"))
+    if opts.learning and opts.episodes is None:
+        backbone.append(Child("trainer", ["trainer", "--watch", *common], logs / "trainer.log"))
+        robot = ["robot", "--backend", "twin", "--policy", "latest", "--bottle", opts.bottle, *common]
+        backbone.append(Child("robot", robot, logs / "robot.log"))
     return router, backbone, masters
+
+
+def _learn(opts: UpOptions, env: dict[str, str]) -> int:
+    """The bounded run's last act: train on what was recorded, evaluate in the twin, print the table."""
+    import subprocess
+
+    out = opts.home / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    steps = (
+        ("train", ["train", "--data", str(opts.home), "--profile", opts.profile, "--no-progress"]),
+        (
+            "eval",
+            [
+                *("eval", "--policy", "latest", "--bottle", opts.bottle, "--trials", str(opts.trials)),
+                *("--seed", "0", "--json", str(out / "eval.json"), "--markdown", str(out / "eval.md")),
+            ],
+        ),
+    )
+    for name, args in steps:
+        print(f"m2r up: {name}: m2r {' '.join(args)}", flush=True)
+        result = subprocess.run([sys.executable, "-m", "services.cli.main", *args], env=env)
+        if result.returncode != 0:
+            print(f"m2r up: {name} failed with status {result.returncode}", file=sys.stderr)
+            return 1
+    print(f"m2r up: evaluation written to {out / 'eval.json'} and {out / 'eval.md'}", flush=True)
+    return 0
 
 
 class StatusBoard:
@@ -93,6 +131,11 @@ def run_up(opts: UpOptions, stop: threading.Event) -> int:
     env = {**os.environ, "M2R_HOME": str(opts.home)}
     router, backbone, masters = _services(opts, endpoint)
     started: list[Child] = []
+    if opts.learning:
+        # The trainer signs versions with this fleet's key; the robot trusts the keys present at start.
+        from trainer.registry.signing import load_or_create_signer
+
+        load_or_create_signer(opts.home / "keys")
     try:
         router.start(env)
         started.append(router)
@@ -127,6 +170,8 @@ def run_up(opts: UpOptions, stop: threading.Event) -> int:
         if failed:
             print(f"m2r up: {', '.join(failed)} failed; see their logs", file=sys.stderr)
             return 1
+        if opts.exit_when_done and not stop.is_set():
+            return _learn(opts, env)
         return 0
     finally:
         # Masters first, the router last: everyone can still talk while the others shut down.
