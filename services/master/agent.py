@@ -229,6 +229,14 @@ class MasterAgent:
             while self._unacked and time.monotonic() < deadline and not stop.is_set():
                 self._acked_event.wait(timeout=min(0.5, max(deadline - time.monotonic(), 0.01)))
             missing = sorted(self._unacked)
+        if missing and stop.is_set():
+            log.warning(
+                "stopping with %d episode(s) not yet acknowledged: they stay in the spool and are announced "
+                "again at the next start: %s",
+                len(missing),
+                ", ".join(missing),
+            )
+            return 1
         if missing:
             log.error(
                 "%d episode(s) not acknowledged after %.0f s: %s", len(missing), timeout_s, ", ".join(missing)
