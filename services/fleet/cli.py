@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bottle", choices=("A", "B", "C"), default="A")
     parser.add_argument("--pace", type=float, default=1.0, help="sim time × real time (0: flat out)")
     parser.add_argument("--no-dashboard", action="store_true", help="do not start the rerun dashboard")
+    parser.add_argument("--web-port", type=int, default=9090, help="dashboard viewer port on 127.0.0.1")
+    parser.add_argument("--grpc-port", type=int, default=9876, help="dashboard gRPC port on 127.0.0.1")
     parser.add_argument("--calibration", metavar="FILE", help="calibration artifact every station applies")
 
 
@@ -62,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         fleet=args.fleet or "local",
         calibration=args.calibration or "",
         learning=not args.no_learning,
+        dashboard_ports=(args.web_port, args.grpc_port),
         exit_when_done=args.exit_when_done,
         profile=args.profile,
         trials=args.trials,

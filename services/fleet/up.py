@@ -35,6 +35,7 @@ class UpOptions:
     bottle: str = "A"
     pace: float = 1.0
     dashboard: bool = True
+    dashboard_ports: tuple[int, int] = (9090, 9876)  # web viewer, gRPC (both on 127.0.0.1)
     fleet: str = "local"
     calibration: str = ""  # artifact every station applies (m2r calibrate); empty: uncalibrated
     learning: bool = True  # continuous runs: the trainer service and the robot agent
@@ -49,7 +50,9 @@ def _services(opts: UpOptions, endpoint: str) -> tuple[Child, list[Child], list[
     router = Child("router", ["router", "--listen", endpoint, "--fleet", opts.fleet], logs / "router.log")
     backbone = [Child("ingest", ["ingest", *common], logs / "ingest.log")]
     if opts.dashboard:
-        backbone.append(Child("dashboard", ["dashboard", *common], logs / "dashboard.log"))
+        web, grpc = (str(p) for p in opts.dashboard_ports)
+        dashboard = ["dashboard", *common, "--web-port", web, "--grpc-port", grpc]
+        backbone.append(Child("dashboard", dashboard, logs / "dashboard.log"))
     masters = []
     for i in range(1, opts.masters + 1):
         args = ["master", *common, "--station", f"station-{i}", "--rig", "sim", "--bottle", opts.bottle]

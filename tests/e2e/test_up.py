@@ -12,7 +12,10 @@ from tests.conftest import REPO, free_port, m2r_command
 
 def test_a_bounded_local_fleet_records_and_stops_cleanly(tmp_path) -> None:
     result = subprocess.run(
-        m2r_command("up", "--masters", "2", "--episodes", "1", "--pace", "0", "--port", str(free_port())),
+        m2r_command(
+            *("up", "--masters", "2", "--episodes", "1", "--pace", "0", "--port", str(free_port())),
+            *("--web-port", str(free_port()), "--grpc-port", str(free_port())),
+        ),
         capture_output=True,
         text=True,
         cwd=REPO,

@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import secrets
+import time
 from pathlib import Path
 
 import zenoh
@@ -114,21 +115,27 @@ def publish_announcement(
 def _get_chunk(
     session: zenoh.Session, key: str, offset: int, length: int, timeout_s: float
 ) -> tuple[bytes, int]:
+    """One chunk of a served file. A query that finds no queryable returns at once with no reply (a
+    server that has just started may not be routed yet), so it is asked again until timeout_s."""
     request = json.dumps({"offset": offset, "length": length}).encode()
-    try:
-        replies = session.get(key, payload=request, encoding=_JSON, timeout=timeout_s)
-        for reply in replies:
-            if reply.ok is None:
-                text = reply.err.payload.to_bytes().decode("utf-8", errors="replace")
-                raise FetchError(f"{key}: the server answered an error: {text}")
-            sample = reply.ok
-            meta = json.loads(sample.attachment.to_bytes()) if sample.attachment is not None else {}
-            if "size_bytes" not in meta:
-                raise FetchError(f"{key}: a reply without the file's size")
-            return sample.payload.to_bytes(), int(meta["size_bytes"])
-    except zenoh.ZError as e:
-        raise FetchError(f"{key}: query failed: {e}") from None
-    raise FetchError(f"{key}: no reply within {timeout_s} s (is the trainer serving this version?)")
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            replies = session.get(key, payload=request, encoding=_JSON, timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is None:
+                    text = reply.err.payload.to_bytes().decode("utf-8", errors="replace")
+                    raise FetchError(f"{key}: the server answered an error: {text}")
+                sample = reply.ok
+                meta = json.loads(sample.attachment.to_bytes()) if sample.attachment is not None else {}
+                if "size_bytes" not in meta:
+                    raise FetchError(f"{key}: a reply without the file's size")
+                return sample.payload.to_bytes(), int(meta["size_bytes"])
+        except zenoh.ZError as e:
+            raise FetchError(f"{key}: query failed: {e}") from None
+        if time.monotonic() + 0.1 > deadline:
+            raise FetchError(f"{key}: no reply within {timeout_s} s (is the trainer serving this version?)")
+        time.sleep(0.1)
 
 
 def _get_file(session: zenoh.Session, key: str, chunk_bytes: int, timeout_s: float, max_bytes: int) -> bytes:
