@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import argparse
 import collections
-import pickle
+import json
+import struct
 import tempfile
 import time
 from dataclasses import dataclass
@@ -46,14 +47,28 @@ class Template:
         return sum(len(p) for _, _, p in self.messages)
 
     def save(self, path: Path) -> None:
-        path.write_bytes(pickle.dumps({"format": FORMAT, **self.__dict__}))
+        """A JSON index (length-prefixed) followed by the payloads back to back: data, never code."""
+        index = {
+            "format": FORMAT,
+            "duration_s": self.duration_s,
+            "record_s": self.record_s,
+            "messages": [(s, t, len(p)) for s, t, p in self.messages],
+        }
+        head = json.dumps(index).encode()
+        path.write_bytes(struct.pack("<Q", len(head)) + head + b"".join(p for _, _, p in self.messages))
 
     @classmethod
     def load(cls, path: Path) -> Template:
-        d = pickle.loads(Path(path).read_bytes())  # our own file, written by save() in this run
-        if d.pop("format") != FORMAT:
+        data = Path(path).read_bytes()
+        (n,) = struct.unpack_from("<Q", data)
+        index = json.loads(data[8 : 8 + n])
+        if index.get("format") != FORMAT:
             raise ValueError(f"{path} is not a {FORMAT} file")
-        return cls(**d)
+        pos, messages = 8 + n, []
+        for stream, offset_ns, size in index["messages"]:
+            messages.append((stream, offset_ns, data[pos : pos + size]))
+            pos += size
+        return cls(messages, index["duration_s"], index["record_s"])
 
 
 def record(seed: int = 0) -> Template:
