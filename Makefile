@@ -30,7 +30,8 @@ $(GENERATED): $(PROTOS) $(INSTALLED)
 
 proto: $(GENERATED)
 
-# The embedded default: the local fleet (router, ingest, dashboard, 3 sim stations) until Ctrl-C.
+# The embedded default: the local fleet (router, ingest, dashboard, 3 sim stations, trainer, robot)
+# until Ctrl-C.
 run: setup
 	$(M2R) up
 

@@ -18,6 +18,10 @@ class StreamRates:
     gaze: float = field(default=120.0, metadata=limits(min=1.0, max=1000.0))
     stereo: float = field(default=10.0, metadata=limits(min=0.5, max=120.0))
 
+    def as_dict(self) -> dict[str, float]:
+        """Stream name → rate, Hz (the Rig interface's `rates_hz`)."""
+        return {"joints": self.joints, "wrench": self.wrench, "gaze": self.gaze, "stereo": self.stereo}
+
 
 @dataclass
 class MasterSettings:

@@ -399,6 +399,7 @@ def load_version(
         if fname not in v.files:
             raise IntegrityError(f"{path / fname}: named by config.json but not in the manifest")
         try:
+            # safetensors parsed from bytes: tensors only, never code (not torch.load).
             weights[name] = safetensors.torch.load(v.files[fname])
         except SafetensorError as e:
             raise IntegrityError(f"{path / fname}: not a safetensors file: {e}") from None

@@ -67,8 +67,7 @@ class ReplayRig:
     def rates_hz(self) -> dict[str, float]:
         from services.master.settings import StreamRates
 
-        r = StreamRates()
-        return {"joints": r.joints, "wrench": r.wrench, "gaze": r.gaze, "stereo": r.stereo}
+        return StreamRates().as_dict()
 
     def connect(self) -> None:
         pass

@@ -110,8 +110,7 @@ class SimRig:
 
     @property
     def rates_hz(self) -> dict[str, float]:
-        r = self.rates
-        return {"joints": r.joints, "wrench": r.wrench, "gaze": r.gaze, "stereo": r.stereo}
+        return self.rates.as_dict()
 
     def connect(self) -> None:
         from services.sim.rig import RigConfig
