@@ -5,7 +5,9 @@ Frames: stereo 256² global views rendered from the master variant of the sim (s
             simplejpeg.encode_jpeg on the same two arrays (q90, RGB)
     decode  trainer.dataset.episode.decode_view(jpeg, size) (the shard → cache path; the robot runtime's
             view_tensor uses it too) vs simplejpeg.decode_jpeg with the same arguments, at the `cpu`
-            profile's 64² (DCT-scaled decode) and the `paper` profile's 256²
+            profile's 64² (DCT-scaled decode) and the `paper` profile's 256²; where no resize is left
+            decode_view returns the decoder's (H, W, 3) buffer as a (3, H, W) view, so the CHW transpose
+            happens in the copy its consumers make anyway (read_episode's frames array, view_tensor's stack)
 Rates are per CPU-second of the measuring thread (time.thread_time), in 12 alternating slices per side, the
 median reported: single-threaded codec work measured this way does not count the neighbours' load.
 """
@@ -114,14 +116,12 @@ def main() -> None:
     decoded = [simplejpeg.decode_jpeg(j, colorspace="RGB") for j in jpegs]
     chw = _rate(lambda rgb: np.ascontiguousarray(rgb.transpose(2, 0, 1)), decoded, secs)
     dec = _rate(lambda j: simplejpeg.decode_jpeg(j, colorspace="RGB"), jpegs, secs)
-    missed = [r for r in report.rows if r.met is False]
-    if missed:
-        report.note(
-            f"decode_view returns (3, H, W): after simplejpeg's HWC decode it copies the image to CHW order "
-            f"(np.ascontiguousarray(rgb.transpose(2, 0, 1))). Measured alone on the 256² images: decode "
-            f"{1e6 / dec:.0f} µs, the CHW copy {1e6 / chw:.0f} µs ({100 * dec / chw:.0f} % of the decode; "
-            "16× less at 64²): that copy is the gap to simplejpeg."
-        )
+    report.note(
+        f"A C-order CHW copy of a decoded 256² image (np.ascontiguousarray(rgb.transpose(2, 0, 1))) costs "
+        f"{1e6 / chw:.0f} µs against the decode's {1e6 / dec:.0f} µs ({100 * dec / chw:.0f} %); decode_view "
+        "leaves it to the copy its consumers make into their own arrays (it returns a (3, H, W) view of the "
+        "decoded buffer when no resize is needed)."
+    )
     sizes = [len(j) for j in jpegs]
     report.tables.append(
         Table(

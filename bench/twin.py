@@ -1,12 +1,20 @@
 """6. Twin: physics steps/s of the project's stepping vs bare mujoco.mj_step, and the twin's real-time factor.
 
 Physics (no rendering), the robot variant's model at 500 Hz, alternated on the same model and data, in
-steps per CPU-second of the measuring thread:
+steps per CPU-second of the measuring thread (each ratio the median of the runs' back-to-back pairs):
     baseline   for _ in range(n): mujoco.mj_step(model, data)
     SimWorld   services.sim.world.SimWorld.step() per physics step
-    TwinRobot  services.robot.twin.TwinRobot's physics path per step (both arms' CartesianServo.apply,
-               SimWorld.step, the F/T read with sensor noise into the wrench window) — what the robot twin
-               runs 50 times per control period
+    TwinRobot  services.robot.twin.TwinRobot's physics path (TwinRobot._advance: both arms' servo
+               references, the steps, the F/T row with sensor noise after each step into the wrench
+               window) with the servos holding their targets
+Control periods, both sides from the same episode start and bit-identical physics (the arms moving):
+    TwinRobot  each 0.1 s period both arms' servos take a new joint target (CartesianServo.command_joints,
+               what TwinRobot._send does after the safety layer's IK), then TwinRobot._advance(period): the
+               servoL segment's references at every step, the steps, the F/T rows
+    baseline   a bare mj_step loop writing the same per-step controls (recorded from the twin) into
+               data.ctrl before each step, on its own copy of the episode's start, alternating with the
+               twin in slices of 10 periods
+    and the same with a 100 Hz on_tick callback (the evaluation's detectors' rate; context, no target)
 Real-time factor = simulated time / wall time of the twin at the 10 Hz control rate:
     physics + stereo 256² rendering (TwinRobot observe + hold each period)
     + policy: services.robot.runtime.PolicyRuntime (JPEG round trip of the views, Policy.act at the `cpu`
@@ -17,10 +25,11 @@ and bench/sim_render.py (one core, 256² stereo frames/s, its own target ≥ 20)
 from __future__ import annotations
 
 import re
+import statistics
 import subprocess
 import time
 
-from bench.common import PY, REPO, Report, Row, Table, bench_args, finish, ratio_row, short_func
+from bench.common import PY, REPO, Report, Row, Table, bench_args, finish, paired_row, short_func
 
 
 def _rate(fn, seconds: float) -> float:
@@ -91,18 +100,46 @@ def main() -> None:
             twin_bare_r.append(_rate(lambda k, tm=tm, td=td: [step(tm, td) for _ in range(k)], secs))
             twin_r.append(_rate(twin_physics, secs))
     med = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
-    report.add(
-        ratio_row("SimWorld.step physics", med(proj_r), med(bare_r), "steps/CPU-s", "bare mj_step", 0.90)
-    )
+    periods_r, periods_bare_r, ticks_r, ticks_bare_r = [], [], [], []
+    if twin is not None:
+        periods = 150 if args.quick else 600
+        for _ in range(reps):
+            t, b = _control_periods(twin, periods, ticks=False)
+            periods_r.append(t)
+            periods_bare_r.append(b)
+            t, b = _control_periods(twin, periods // 3, ticks=True)
+            ticks_r.append(t)
+            ticks_bare_r.append(b)
+    report.add(paired_row("SimWorld.step physics", proj_r, bare_r, "steps/CPU-s", "bare mj_step", 0.90))
     if twin is not None:
         report.add(
-            ratio_row(
+            paired_row(
                 "TwinRobot physics path (servo + step + F/T)",
-                med(twin_r),
-                med(twin_bare_r),
+                twin_r,
+                twin_bare_r,
                 "steps/CPU-s",
                 "bare mj_step",
                 0.90,
+            )
+        )
+        report.add(
+            paired_row(
+                "TwinRobot control periods (servoL segment + step + F/T)",
+                periods_r,
+                periods_bare_r,
+                "steps/CPU-s",
+                "bare mj_step writing the same controls",
+                0.90,
+            )
+        )
+        report.add(
+            Row(
+                "TwinRobot control periods with a 100 Hz on_tick (evaluation)",
+                med(ticks_r),
+                "steps/CPU-s",
+                med(ticks_bare_r),
+                "bare mj_step writing the same controls",
+                statistics.median(t / b for t, b in zip(ticks_r, ticks_bare_r, strict=True)),
             )
         )
         twin.disconnect()
@@ -124,8 +161,16 @@ def main() -> None:
             ],
         )
     )
-    if twin_r and med(twin_r) / med(twin_bare_r) < 0.90:
-        _profile_twin(report, dt)
+    if twin_r:
+        report.tables.append(
+            Table(
+                "Control periods (steps/s; the baseline replays the twin's controls on the same episode)",
+                ["run", "bare mj_step", "TwinRobot periods", "bare mj_step", "TwinRobot periods + on_tick"],
+                [[i + 1, periods_bare_r[i], periods_r[i], ticks_bare_r[i], ticks_r[i]] for i in range(reps)],
+            )
+        )
+        if med(twin_r) / med(twin_bare_r) < 0.90 or med(periods_r) / med(periods_bare_r) < 0.90:
+            _profile_twin(report, dt)
 
     # Real-time factor
     steps = 30 if args.quick else 100
@@ -188,6 +233,60 @@ def main() -> None:
     finish(report, args)
 
 
+def _control_periods(twin, periods: int, *, ticks: bool, slice_periods: int = 10) -> tuple[float, float]:
+    """(TwinRobot, bare mj_step) steps per CPU-second over `periods` control periods from episode 0's
+    start, each period both servos retargeted by ±0.02 rad. The bare side replays the twin's controls on
+    its own copy of the episode's start (the same physics, bit for bit), the two alternating in slices of
+    `slice_periods` periods."""
+    import mujoco
+    import numpy as np
+
+    w = twin.world
+    m, d = w.model, w.data
+    per = max(1, round(twin.period_s / m.opt.timestep))
+    acts = twin._servo_actuators
+
+    def start() -> dict:
+        twin.on_tick = [lambda: None] if ticks else []
+        twin.begin_episode(0)
+        return {arm: w.joint_angles_rad(arm) for arm in twin._servos}
+
+    def retarget(q0: dict, i: int) -> None:
+        for arm, servo in twin._servos.items():
+            servo.command_joints(q0[arm] + (0.02 if i % 2 else -0.02))
+
+    q0 = start()  # the controls the twin applies, period by period
+    rows = np.empty((periods * per, m.nu))
+    for i in range(periods):
+        retarget(q0, i)
+        block = rows[i * per : (i + 1) * per]
+        block[:] = d.ctrl
+        block[:, acts] = twin._servo_ctrl(per)
+        twin._advance(twin.period_s)
+
+    q0 = start()
+    bare = mujoco.MjData(m)
+    mujoco.mj_copyData(bare, m, d)
+    ctrl, step = bare.ctrl, mujoco.mj_step
+    twin_s = bare_s = 0.0
+    for first in range(0, periods, slice_periods):
+        last = min(periods, first + slice_periods)
+        t0 = time.thread_time()
+        for i in range(first, last):
+            retarget(q0, i)
+            twin._advance(twin.period_s)
+        t1 = time.thread_time()
+        for row in rows[first * per : last * per]:
+            ctrl[:] = row
+            step(m, bare)
+        t2 = time.thread_time()
+        twin_s, bare_s = twin_s + t1 - t0, bare_s + t2 - t1
+    twin.on_tick = []
+    if not np.array_equal(d.qpos, bare.qpos):
+        raise RuntimeError("the bare replay did not follow the twin's physics")
+    return periods * per / twin_s, periods * per / bare_s
+
+
 def _rtf_with_policy(steps: int):
     from bench.policies import fresh_version
     from services.robot.runtime import LoadedPolicy, PolicyRuntime
@@ -212,16 +311,21 @@ def _profile_twin(report: Report, dt: float) -> None:
 
     twin = TwinRobot(render=False)
     twin.connect()
+    q0 = {arm: twin.world.joint_angles_rad(arm) for arm in twin._servos}
+    periods = max(1, round(2000 * dt / twin.period_s))
     prof = cProfile.Profile()
     prof.enable()
-    twin._advance(2000 * dt)
+    for i in range(periods):  # control periods, as in _control_periods
+        for arm, servo in twin._servos.items():
+            servo.command_joints(q0[arm] + (0.02 if i % 2 else -0.02))
+        twin._advance(twin.period_s)
     prof.disable()
     twin.disconnect()
     st = pstats.Stats(prof)
     rows = sorted(((tt, f) for f, (_cc, _nc, tt, _ct, _c) in st.stats.items()), reverse=True)[:6]
     total = st.total_tt
     parts = ", ".join(f"{short_func(f[0], f[2])} {100 * tt / total:.0f} %" for tt, f in rows)
-    report.note(f"TwinRobot per-step path, cProfile own time (2000 steps): {parts}.")
+    report.note(f"TwinRobot control periods, cProfile own time ({periods} periods, 2000 steps): {parts}.")
 
 
 def _sim_render(frames: int) -> float | None:

@@ -282,6 +282,19 @@ class WrenchRing:
         self._head = (self._head + 1) % len(self._rows)
         self.stamp_ns = stamp_ns
 
+    def extend(self, rows: np.ndarray, stamp_ns: int) -> None:
+        """push() each of `rows` (k, 12) in order, the newest stamped `stamp_ns`: one write per slot."""
+        k, n = len(rows), len(self._rows)
+        if k == 0:
+            return
+        keep = min(k, n)  # older rows would be overwritten within this call
+        first = (self._head + k - keep) % n
+        split = min(keep, n - first)  # up to the ring's end, then from its start
+        self._rows[first : first + split] = rows[k - keep : k - keep + split]
+        self._rows[: keep - split] = rows[k - keep + split :]
+        self._head = (self._head + k) % n
+        self.stamp_ns = stamp_ns
+
     def window(self) -> np.ndarray:
         """(n, 12), a copy, newest last."""
         return np.roll(self._rows, -self._head, axis=0)

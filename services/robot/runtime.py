@@ -116,12 +116,11 @@ def view_tensor(obs: Observation, size: int, quality: int = JPEG_QUALITY):
 
     from trainer.dataset.episode import decode_view
 
-    eyes = []
-    for eye in EYES:
+    out = np.empty((len(EYES), 3, size, size), np.uint8)  # contiguous CHW: decode_view may return a view
+    for i, eye in enumerate(EYES):
         rgb = np.ascontiguousarray(obs.views[eye])
-        jpeg = simplejpeg.encode_jpeg(rgb, quality=quality, colorspace="RGB")
-        eyes.append(decode_view(jpeg, size))
-    return torch.from_numpy(np.stack(eyes)).float().div_(255.0)
+        out[i] = decode_view(simplejpeg.encode_jpeg(rgb, quality=quality, colorspace="RGB"), size)
+    return torch.from_numpy(out).float().div_(255.0)
 
 
 class LatencyWindow:

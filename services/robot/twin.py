@@ -10,6 +10,13 @@ an arm hold). The F/T sensors are read at every physics step (500 Hz, the master
 Gaussian noise as the sim rig's sensors.
 `observe` renders the two 256×256 global views the head camera would give (the paper's crops).
 
+Physics runs in blocks (a period's 50 steps): the servo controls of every step of the block are computed at
+once (the servos' straight joint segments are known for the period) and its F/T noise drawn at once; the
+steps run in C through SimWorld.step_sensed, which returns the sensor readings after each step, in one
+piece, or in pieces ending at each `tick_s` while `on_tick` has callbacks (a callback that commands a servo
+is followed from the next step). Bit for bit what stepping one at a time with CartesianServo.apply and a
+sensor read after each step gives (tests/robot/test_twin_physics.py).
+
 An episode starts from a seed exactly as a demonstration with that seed did (services.sim.rig): the bottle
 pose and cap torque of `episode_setup(seed)` and the demonstrator's home tip poses for that seed. The sim
 world stays reachable as `.world` for the success detectors of the evaluation (ground truth the real
@@ -19,6 +26,7 @@ robot does not have); `on_tick` callbacks run every `tick_s` of simulated time (
 from __future__ import annotations
 
 import logging
+import operator
 from collections.abc import Callable
 
 import numpy as np
@@ -31,6 +39,9 @@ log = logging.getLogger("m2r.robot.twin")
 
 FT_FORCE_NOISE_N = 0.03  # services.sim.rig.RigConfig's sensor noise, so the twin reads like the rig
 FT_TORQUE_NOISE_NM = 0.0015
+# per wrench channel (trainer.batch.WRENCH_CHANNELS: per arm force xyz then torque xyz)
+FT_NOISE_SD = np.tile(np.repeat([FT_FORCE_NOISE_N, FT_TORQUE_NOISE_NM], 3), len(ARMS))
+BLOCK_STEPS = 500  # at most this many steps get their controls and noise at once (one step_sensed call)
 SETTLE_S = 0.1  # the world settles (bottle on the table) before an episode's first observation
 
 
@@ -64,6 +75,9 @@ class TwinRobot(Robot):
         self._grip_m = dict.fromkeys(ARMS, GRIPPER_OPEN_MAX_M)
         self._wrench = WrenchRing(wrench_window)
         self._noise = np.random.default_rng(0)
+        self._ft_adr = np.zeros(0, int)  # sensordata addresses of the 12 wrench channels
+        self._ft_all = False  # they are all of sensordata, in order
+        self._servo_actuators = np.zeros(0, int)  # the servos' joint actuators, in self._servos order
 
     @property
     def observation_spec(self):
@@ -84,6 +98,14 @@ class TwinRobot(Robot):
         from services.sim.world import SimWorld
 
         self.world = SimWorld(SceneConfig(variant="robot", bottle=self.bottle, robot=self.robot_model))
+        arms = self.world.arms
+        self._ft_adr = np.concatenate(
+            [
+                np.r_[a.ft_force_adr : a.ft_force_adr + 3, a.ft_torque_adr : a.ft_torque_adr + 3]
+                for a in map(arms.get, ARMS)
+            ]
+        )
+        self._ft_all = np.array_equal(self._ft_adr, np.arange(self.world.model.nsensordata))
         if self.render:
             import mujoco
 
@@ -113,6 +135,7 @@ class TwinRobot(Robot):
         home = home_tip_poses(np.random.default_rng([self.seed, 1]))  # the demonstration's own draw
         w.reset(setup, home_joint_angles(w, home), gripper_open_m=GRIPPER_OPEN_MAX_M)
         self._servos = {arm: CartesianServo(w, arm, period_s=self.period_s) for arm in ARMS}
+        self._servo_actuators = np.concatenate([w.arms[arm].actuators for arm in self._servos])
         self._grip_m = dict.fromkeys(ARMS, GRIPPER_OPEN_MAX_M)
         self._noise = np.random.default_rng([self.seed, 2])
         self._wrench.fill(self._read_wrench(), w.time_ns)
@@ -121,12 +144,8 @@ class TwinRobot(Robot):
 
     # -- reading --------------------------------------------------------------------------------------
     def _read_wrench(self) -> np.ndarray:
-        row = []
-        for arm in ARMS:
-            force, torque = self.world.wrench_ft(arm)
-            row.extend(force + self._noise.normal(0.0, FT_FORCE_NOISE_N, 3))
-            row.extend(torque + self._noise.normal(0.0, FT_TORQUE_NOISE_NM, 3))
-        return np.asarray(row)
+        """One noisy F/T row now (the noise drawn channel by channel, as the blocks draw it)."""
+        return self.world.data.sensordata[self._ft_adr] + self._ft_noise(1)[0]
 
     def _read(self) -> Observation:
         w = self.world
@@ -157,14 +176,79 @@ class TwinRobot(Robot):
         self._advance(self.period_s)
 
     def _advance(self, duration_s: float) -> None:
+        """Physics for `duration_s`: in blocks of at most BLOCK_STEPS steps whose servo controls and F/T
+        noise are made at once, stepped in pieces that end at each `tick_s` while on_tick has callbacks."""
         w = self.world
-        steps = max(1, round(duration_s / w.model.opt.timestep))
-        tick_steps = max(1, round(self.tick_s / w.model.opt.timestep))
-        for i in range(steps):
-            for servo in self._servos.values():
-                servo.apply()
-            w.step()
-            self._wrench.push(self._read_wrench(), w.time_ns)
-            if (i + 1) % tick_steps == 0:
-                for callback in self.on_tick:
-                    callback()
+        dt = w.model.opt.timestep
+        steps = max(1, round(duration_s / dt))
+        tick_steps = max(1, round(self.tick_s / dt))
+        done = 0
+        while done < steps:
+            block = min(steps - done, BLOCK_STEPS)
+            ctrl = self._servo_ctrl(block)
+            noise = self._ft_noise(block)
+            servos = self._servo_key() if self.on_tick else None
+            at = 0
+            while at < block:
+                n = min(block - at, tick_steps - done % tick_steps) if self.on_tick else block - at
+                self._physics(None if ctrl is None else ctrl[at : at + n], noise[at : at + n])
+                at, done = at + n, done + n
+                if done % tick_steps == 0 and self.on_tick:
+                    for callback in self.on_tick:
+                        callback()
+                    if (
+                        ctrl is not None
+                        and at < block
+                        and any(map(operator.is_not, self._servo_key(), servos))
+                    ):
+                        ctrl[at:] = self._servo_ctrl(block - at)  # a callback commanded a servo
+                        servos = self._servo_key()
+
+    def _ft_noise(self, n: int) -> np.ndarray:
+        """(n, 12) F/T noise: the values, in the stream's order, of normal(0.0, sd) drawn channel by channel
+        (Generator.normal is loc + scale · standard_normal; the array-scale form of it is slower)."""
+        z = self._noise.standard_normal((n, len(FT_NOISE_SD)))
+        z *= FT_NOISE_SD
+        z += 0.0
+        return z
+
+    def _physics(self, ctrl: np.ndarray | None, noise: np.ndarray) -> None:
+        """len(noise) physics steps with these servo controls; the noisy F/T row after each into the ring."""
+        w = self.world
+        sensed = w.step_sensed(len(noise), ctrl, self._servo_actuators if ctrl is not None else None)
+        rows = sensed if self._ft_all else sensed[:, self._ft_adr]  # step_sensed's own array: added in place
+        rows += noise
+        self._wrench.extend(rows, w.time_ns)
+
+    def _servo_key(self) -> list:
+        """What a servo command replaces (JointSegment.retarget assigns new arrays): compare with `is`."""
+        return [x for s in self._servos.values() for x in (s.segment, s.segment.q_from, s.segment.q_to)]
+
+    def _servo_ctrl(self, n: int) -> np.ndarray | None:
+        """The joint controls CartesianServo.apply sets before each of the next n steps, (n, 6·arms) for
+        self._servo_actuators (None without servos): JointSegment.at for the times of n steps at once, with
+        the velocity fed forward as SimWorld.set_joint_targets feeds it."""
+        if not self._servos:
+            return None
+        w = self.world
+        segments = [servo.segment for servo in self._servos.values()]
+        t = np.full(n, w.model.opt.timestep)
+        t[0] = w.data.time
+        t = np.add.accumulate(t)[:, None]  # data.time before each step, summed as mj_step sums it
+        t_from = np.array([g.t_from for g in segments])
+        duration = np.array([g.duration_s for g in segments])
+        q_from = np.array([g.q_from for g in segments])  # (arms, joints)
+        q_to = np.array([g.q_to for g in segments])
+        s = (t - t_from) / duration  # (n, arms)
+        if w.data.time < max(g.t_from for g in segments):  # one starts later (not made by command_joints)
+            s = np.where(s < 0.0, 0.0, s)  # max(s, 0.0)
+        ended = s >= 1.0  # those steps hold q_to with no velocity
+        arms = tuple(self._servos)
+        held = w.joint_ctrl(arms, q_to, np.zeros_like(q_to)) if ended.any() else None
+        if held is not None and ended.all():
+            return np.broadcast_to(held.reshape(-1), (n, held.size)).copy()
+        span = q_to - q_from
+        ctrl = w.joint_ctrl(arms, q_from + s[:, :, None] * span, span / duration[:, None])
+        if held is not None:
+            ctrl = np.where(ended[:, :, None], held, ctrl)
+        return ctrl.reshape(n, -1)

@@ -7,10 +7,11 @@ y along the finger travel), ft (the F/T sensor: flange orientation, origin at th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
+from mujoco import rollout as mj_rollout
 
 from services.sim.bottles import BottleSpec, bottle_spec
 from services.sim.layout import ARMS
@@ -56,6 +57,38 @@ def _arm_ids(model: mujoco.MjModel, arm: str) -> ArmIds:
             int(g) for g in np.nonzero(np.isin(model.geom_bodyid, list(gripper_bodies)))[0]
         ),
     )
+
+
+_S = mujoco.mjtState
+_ROLLOUT_STATE = int(_S.mjSTATE_FULLPHYSICS)  # what mujoco.rollout starts from
+_SAVE_SPEC = int(_S.mjSTATE_INTEGRATION)  # everything mj_step depends on (a bit-exact restart)
+_QFRC_APPLIED, _XFRC_APPLIED = int(_S.mjSTATE_QFRC_APPLIED), int(_S.mjSTATE_XFRC_APPLIED)
+# The user inputs a rollout resets to defaults unless its control vectors carry them (applied forces are
+# added only when nonzero: zeroing zeros changes nothing).
+_ROLLOUT_INPUTS = int(
+    _S.mjSTATE_CTRL
+    | _S.mjSTATE_EQ_ACTIVE
+    | _S.mjSTATE_MOCAP_POS
+    | _S.mjSTATE_MOCAP_QUAT
+    | _S.mjSTATE_USERDATA
+)
+_ROLLOUT_ALL_INPUTS = int(_S.mjSTATE_USER)
+
+
+@dataclass
+class _RolloutBuffers:
+    rollout: mj_rollout.Rollout
+    models: list[mujoco.MjModel]
+    datas: list[mujoco.MjData]
+    saved: np.ndarray
+    state0: np.ndarray
+    warmstart0: np.ndarray
+    rows: dict[int, np.ndarray] = field(default_factory=dict)  # mjtState spec → a state vector of it
+
+    def input_row(self, model: mujoco.MjModel, spec: int) -> np.ndarray:
+        if spec not in self.rows:
+            self.rows[spec] = np.empty(mujoco.mj_stateSize(model, spec))
+        return self.rows[spec]
 
 
 @dataclass(frozen=True)
@@ -110,6 +143,8 @@ class SimWorld:
             arm: np.asarray(self.config.gains.kd_nms_per_rad) / np.asarray(self.config.gains.kp_nm_per_rad)
             for arm in ARMS
         }
+        self._kd_over_kp_rows: dict[tuple[str, ...], np.ndarray] = {}
+        self._rollout: _RolloutBuffers | None = None  # made on the first step_sensed
 
     # --- episode ---------------------------------------------------------------------------------------
 
@@ -137,6 +172,89 @@ class SimWorld:
     def step(self, n: int = 1) -> None:
         mujoco.mj_step(self.model, self.data, nstep=n)
 
+    def step_sensed(
+        self, n: int, ctrl: np.ndarray | None = None, actuators: np.ndarray | None = None
+    ) -> np.ndarray:
+        """n physics steps with per-step controls; returns (n, nsensordata): data.sensordata after each step.
+
+        `ctrl` (n, len(actuators)) holds the actuators' controls of each step (`actuators`: ids, default
+        all of them), written before that step; None keeps data.ctrl through the n steps. Bit for bit the
+        same as
+
+            for i in range(n):
+                data.ctrl[actuators] = ctrl[i]; step(); out[i] = data.sensordata
+
+        but the loop runs in C (mujoco.rollout, on this thread), so stepping costs what a bare mj_step
+        does. The rollout clears MuJoCo's warning counters and stops at a warning, so it is used only
+        while the counters are zero; a warning raised inside it restores the state before the call and
+        runs the Python loop instead (the counters then read as that loop leaves them).
+        """
+        m, d = self.model, self.data
+        out = np.empty((n, m.nsensordata))
+        if n <= 0:
+            return out
+        if ctrl is not None:
+            ctrl = np.asarray(ctrl, dtype=float).reshape(n, -1)
+        if self._warned():
+            self._step_loop(ctrl, actuators, out)
+            return out
+        r = self._rollout_buffers()
+        mujoco.mj_getState(m, d, r.saved, _SAVE_SPEC)
+        mujoco.mj_getState(m, d, r.state0[0], _ROLLOUT_STATE)
+        r.warmstart0[0] = d.qacc_warmstart
+        if ctrl is None:
+            spec, control = _ROLLOUT_ALL_INPUTS, None  # nothing written per step, nothing cleared
+        else:
+            spec = _ROLLOUT_INPUTS  # the inputs the rollout resets unless they are part of its controls
+            if np.count_nonzero(d.qfrc_applied):
+                spec |= _QFRC_APPLIED
+            if np.count_nonzero(d.xfrc_applied):
+                spec |= _XFRC_APPLIED
+            row = r.input_row(m, spec)
+            mujoco.mj_getState(m, d, row, spec)
+            control = np.empty((n, len(row)))
+            control[:] = row  # ctrl leads a user-input state vector (mjtState order)
+            if actuators is None:
+                control[:, : m.nu] = ctrl
+            else:
+                control[:, actuators] = ctrl
+        r.rollout.rollout(
+            r.models, r.datas, r.state0, control, control_spec=spec, skip_checks=True, nstep=n,
+            initial_warmstart=r.warmstart0, sensordata=out,
+        )  # fmt: skip
+        if self._warned():  # stopped at the warning: do the whole call again the exact, slow way
+            mujoco.mj_setState(m, d, r.saved, _SAVE_SPEC)
+            d.warning.number[:] = 0
+            self._step_loop(ctrl, actuators, out)
+        return out
+
+    def _warned(self) -> bool:
+        return np.count_nonzero(self.data.warning.number) > 0  # a view of the counters (iterating is slow)
+
+    def _step_loop(self, ctrl: np.ndarray | None, actuators: np.ndarray | None, out: np.ndarray) -> None:
+        m, d = self.model, self.data
+        for i in range(len(out)):
+            if ctrl is not None:
+                if actuators is None:
+                    d.ctrl[:] = ctrl[i]
+                else:
+                    d.ctrl[actuators] = ctrl[i]
+            mujoco.mj_step(m, d)
+            out[i] = d.sensordata
+
+    def _rollout_buffers(self) -> _RolloutBuffers:
+        if self._rollout is None or self._rollout.datas[0] is not self.data:
+            m = self.model
+            self._rollout = _RolloutBuffers(
+                rollout=mj_rollout.Rollout(nthread=0),
+                models=[m],
+                datas=[self.data],
+                saved=np.empty(mujoco.mj_stateSize(m, _SAVE_SPEC)),
+                state0=np.empty((1, mujoco.mj_stateSize(m, _ROLLOUT_STATE))),  # (nbatch, ·) for the rollout
+                warmstart0=np.empty((1, m.nv)),
+            )
+        return self._rollout
+
     @property
     def time_s(self) -> float:
         return float(self.data.time)
@@ -152,10 +270,24 @@ class SimWorld:
     ) -> None:
         """Joint servo references; the velocity reference is fed forward through the position target,
         kp·(q_ref + kd/kp·qdot_ref − q) − kd·qdot = kp·(q_ref − q) + kd·(qdot_ref − qdot)."""
+        self.data.ctrl[self.arms[arm].actuators] = self.joint_ctrl(arm, q_ref_rad, qdot_ref_rad_s)
+
+    def joint_ctrl(
+        self, arm: str | tuple[str, ...], q_ref_rad: np.ndarray, qdot_ref_rad_s: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The joint servo controls set_joint_targets writes for these references: of one arm (..., 6),
+        or of a tuple of arms (..., len(arms), 6) — rows of references give rows of controls (step_sensed)."""
         ctrl = np.asarray(q_ref_rad, dtype=float)
         if qdot_ref_rad_s is not None:
-            ctrl = ctrl + self._kd_over_kp[arm] * np.asarray(qdot_ref_rad_s, dtype=float)
-        self.data.ctrl[self.arms[arm].actuators] = ctrl
+            ctrl = ctrl + self._kd_over_kp_of(arm) * np.asarray(qdot_ref_rad_s, dtype=float)
+        return ctrl
+
+    def _kd_over_kp_of(self, arm: str | tuple[str, ...]) -> np.ndarray:
+        if isinstance(arm, str):
+            return self._kd_over_kp[arm]
+        if arm not in self._kd_over_kp_rows:
+            self._kd_over_kp_rows[arm] = np.array([self._kd_over_kp[a] for a in arm])
+        return self._kd_over_kp_rows[arm]
 
     def set_gripper(self, arm: str, opening_m: float) -> None:
         """The gripper's opening command (m); below the held object's width the difference is squeeze."""

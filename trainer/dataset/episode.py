@@ -35,7 +35,7 @@ from trainer import batch as K
 
 log = logging.getLogger("m2r.trainer.dataset")
 
-CACHE_FORMAT = "m2r.episode-cache/1"
+CACHE_FORMAT = "m2r.episode-cache/2"  # /2: state7 angles of the turned state frame (kinematics.state)
 CACHE_DIR = "cache"
 ARMS = ("left", "right")  # index 0 / 1 of EpisodeStreams.state7
 SUBTASK_NAMES: dict[int, str] = {
@@ -88,17 +88,21 @@ class EpisodeStreams:
 
 def decode_view(jpeg: bytes, size: int) -> np.ndarray:
     """A JPEG → (3, size, size) uint8 RGB: simplejpeg's DCT scaling to the smallest size ≥ `size`, then an
-    area resize for what is left (a 256² view at 64² or 32² needs no resize at all)."""
+    area resize for what is left (a 256² view at 64² or 32² needs no resize at all).
+
+    Without a resize the result is the decoder's own fresh (H, W, 3) buffer seen as (3, H, W): a strided
+    view, not a copy (every consumer copies it into its own array — the episode's frames, view_tensor's
+    stack — and that copy does the transpose); after a resize it is contiguous."""
     import simplejpeg
 
     try:
         rgb = simplejpeg.decode_jpeg(jpeg, colorspace="RGB", min_height=size, min_width=size)
     except ValueError as e:
         raise DatasetError(f"undecodable JPEG ({len(jpeg)} B): {e}") from None
-    chw = np.ascontiguousarray(rgb.transpose(2, 0, 1))
+    chw = rgb.transpose(2, 0, 1)
     if chw.shape[1:] == (size, size):
         return chw
-    t = torch.from_numpy(chw).float()[None]
+    t = torch.from_numpy(np.ascontiguousarray(chw)).float()[None]
     if chw.shape[1] < size or chw.shape[2] < size:
         t = F.interpolate(t, size=(size, size), mode="bilinear", align_corners=False, antialias=False)
     else:
