@@ -14,8 +14,11 @@ One pass (`TrainerService.run_pass`, the whole of `m2r trainer --once`):
 
 While running (`--watch`, `--serve-only`), every version of the policy in the registry is served
 (trainer.registry.publish), also those published by hand with `m2r train`, and the latest is announced
-at start so robots that join later hear of it. `--once` announces what it publishes but serves nothing
-(it exits): with the timer, keep a `m2r trainer --serve-only` running for robots to fetch from. What each
+at start so robots that join later hear of it. The policy's aliases are answered too
+(m2r/<fleet>/models/<policy>/alias/<alias>, trainer.registry.alias_wire, read from the registry at each
+query), so a robot following `promoted` that starts after `m2r models promote` can ask for it.
+`--once` announces what it publishes but serves nothing (it exits): with the timer, keep a
+`m2r trainer --serve-only` running (m2r-trainer-serve.service) for robots to fetch from. What each
 attempt ended in is kept in M2R_HOME/trainer/<policy>.json.
 """
 
@@ -42,6 +45,7 @@ from trainer.evaluate import evaluate_networks, evaluate_version, regression_gat
 from trainer.fsutil import atomic_write_bytes
 from trainer.jobs import TrainRequest, publish_outcome, run_training
 from trainer.registry import aliases, signing, store
+from trainer.registry.alias_wire import AliasServer
 from trainer.registry.errors import RegistryError
 from trainer.registry.publish import VersionServer, publish_announcement, serve_version
 from trainer.settings import TrainerSettings
@@ -78,6 +82,7 @@ class TrainerService:
         self.session = session
         self.root = store.models_root(self.home)
         self.servers: dict[str, VersionServer] = {}
+        self.alias_server: AliasServer | None = None
         self.passes = 0
         self.long_running = True
         self._token = None
@@ -93,6 +98,8 @@ class TrainerService:
         )
         self.long_running = long_running
         if long_running:
+            if self.settings.serve:
+                self.alias_server = AliasServer(self.session, self.keys, self.root, self.settings.policy)
             self.serve_all()
             latest = self._latest()
             if latest:
@@ -126,6 +133,9 @@ class TrainerService:
         for server in self.servers.values():
             server.close()
         self.servers.clear()
+        if self.alias_server is not None:
+            self.alias_server.close()
+            self.alias_server = None
         if self._token is not None:
             self._token.undeclare()
             self._token = None

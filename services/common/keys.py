@@ -5,6 +5,7 @@ m2r/<fleet>/master/<station>/spool/<episode>/<stream>  the master's spool, a que
 m2r/<fleet>/ingest/ack/<station>                       acknowledgements of committed episodes
 m2r/<fleet>/models/<policy>/announce                   model version announcements
 m2r/<fleet>/models/<policy>/<version>/<file>           model files, a queryable
+m2r/<fleet>/models/<policy>/alias/<alias>              alias changes (promote, rollback), also a queryable
 m2r/<fleet>/robot/<robot>/status                       robot status
 m2r/<fleet>/alive/<role>/<id>                          liveliness tokens
 """
@@ -100,6 +101,15 @@ class FleetKeys:
     def model_files(self, policy: str, version: str = "*") -> str:
         version = version if version == "*" else check_name("version", version)
         return f"{self.prefix}/models/{check_name('policy', policy)}/{version}/**"
+
+    def model_alias(self, policy: str, alias: str) -> str:
+        """Where a change of `alias` is put, and asked for. "alias" is never a version's name (v0001,
+        v0002, ...), so no version's file queryable (declared per version) answers for it."""
+        return f"{self.prefix}/models/{check_name('policy', policy)}/alias/{check_name('alias', alias)}"
+
+    def model_aliases(self, policy: str) -> str:
+        """Every alias of `policy`: the registry server's queryable."""
+        return f"{self.prefix}/models/{check_name('policy', policy)}/alias/*"
 
     # -- robot and liveliness ---------------------------------------------------------------------------
     def robot_status(self, robot_id: str) -> str:

@@ -53,6 +53,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     delivery_pb2.ResendRequest,
     ingest_pb2.IngestStatus,
     models_pb2.ModelAnnouncement,
+    models_pb2.AliasChange,
     robot_pb2.RobotStatus,
     robot_pb2.EvaluationResult,
 )

@@ -9,7 +9,11 @@ stop ends the episode and parks the agent in PROTECTIVE_STOP (no new episode) un
 
 On the wire (proto/KEYS.md): `m2r/<fleet>/robot/<id>/status` (RobotStatus, status_hz, put with
 congestion control DROP: the newest status matters, an old one may go), the liveliness token
-`m2r/<fleet>/alive/robot/<id>`, and the watcher's subscription to model announcements.
+`m2r/<fleet>/alive/robot/<id>`, and the watcher's subscription to model announcements (following
+`promoted`: also to the alias's changes, and a query for it at start).
+
+Trusted keys are M2R_HOME/keys (the trainer's own public key, keys/trusted/*.pub), read at start and again
+when a version's signature does not verify (a key rotated in later), unless `trusted` is given.
 """
 
 from __future__ import annotations
@@ -54,6 +58,8 @@ class RobotAgent:
         self.home = Path(home)
         self.keys = FleetKeys(cfg.common.fleet)
         self.trusted = trusted if trusted is not None else signing.trusted_keys(self.home / "keys")
+        # Given keys are a fixed set; read from the home, they are read again after a key rotation.
+        self.trusted_keys_dir = None if trusted is not None else self.home / "keys"
         self.registry_root = Path(s.registry) if s.registry else store.models_root(self.home)
         self.cache_root = Path(s.cache) if s.cache else self.home / "robot" / "models"
         self.rule = s.transitions.rule()
@@ -90,6 +96,8 @@ class RobotAgent:
                 fetched=c.fetched,
                 fetch_failures=c.fetch_failures,
                 announcements=c.announcements,
+                alias_changes=c.alias_changes,
+                trusted_key_rereads=c.trusted_key_rereads,
             )
         if rt is not None:
             counters["steps"] = rt.steps_total + self.counters.get("steps", 0)
@@ -131,6 +139,7 @@ class RobotAgent:
                 self.cache_root,
                 fetch_timeout_s=s.fetch_timeout_s,
                 device=s.device,
+                trusted_keys_dir=self.trusted_keys_dir,
             )
             self.watcher.start()
             status_stop = threading.Event()

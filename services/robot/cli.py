@@ -3,6 +3,10 @@
     m2r robot --backend twin --policy latest --episodes 5     # the MuJoCo twin, 5 episodes, then exit
     m2r robot --backend ur5 --policy promoted --config robot.toml
 
+`--policy promoted` follows the alias that `m2r models promote` and `rollback` announce over Zenoh
+(services.robot.watcher), switching at the next episode. Trusted keys: M2R_HOME/keys (keys/trusted/*.pub),
+read again when a version's signature does not verify.
+
 Exit status: 0 stopped in order (SIGINT/SIGTERM, or --episodes done); 1 a robot or device error, or a
 protective stop; 2 bad usage or configuration. Only the standard library is imported at top level.
 """

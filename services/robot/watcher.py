@@ -1,14 +1,19 @@
 """Following the fleet: which policy version the next episode runs, fetched, verified and loaded.
 
-    watcher = ModelWatcher(session, keys, "bottle-cap", "latest", trusted, registry_root, cache_root)
+    watcher = ModelWatcher(session, keys, "bottle-cap", "latest", trusted, registry_root, cache_root,
+                           trusted_keys_dir=M2R_HOME / "keys")
     watcher.start()                        # subscribes to m2r/<fleet>/models/bottle-cap/announce
     ...
     loaded, swapped = watcher.select()     # at each episode start, never during one
 
 Selectors:
     latest     the newest version known: announced over Zenoh (and verified), or the registry's `latest`
-    promoted   the registry's `promoted` alias, re-read at every episode start, so `m2r models promote`
-               and `m2r models rollback` take effect at the next episode
+    promoted   the `promoted` alias: changes put on m2r/<fleet>/models/<policy>/alias/promoted by
+               `m2r models promote` / `rollback` (subscribed; asked of the trainer service at start, and
+               again every ALIAS_ASK_RETRY_S until one answers), or the registry's promoted.json when there
+               is a registry directory, re-read at every episode start; the newer of the two (by the
+               change's wall-clock time) wins. A change takes effect at the next episode, its version
+               prefetched meanwhile.
     v0003      exactly that version
 
 Where a version's files come from, in order: the registry directory (`registry_root`, e.g. M2R_HOME/models
@@ -23,6 +28,11 @@ tried again by this process, and the current version keeps running. A fetch that
 is not serving it, a timeout) is not a verdict on the version: counted (`fetch_failures`), tried again at
 the next episode start. Announced versions are prefetched by a
 worker thread (never in Zenoh's callback thread), so an episode start rarely waits for the network.
+
+Trusted keys rotate: when a signature does not verify, the trusted keys are read again from
+`trusted_keys_dir` (trainer.registry.trust.Keyring, at most once per `key_reread_s`, counted in
+`trusted_key_rereads`) and the version is verified again before it is refused. A version refused for its
+signature gets another chance once the trusted keys have changed.
 """
 
 from __future__ import annotations
@@ -30,16 +40,23 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.common.errors import M2RError
 from services.common.keys import FleetKeys
 from services.robot.runtime import LoadedPolicy
+from trainer.registry.trust import Keyring
 
 log = logging.getLogger("m2r.robot.watcher")
 
 SELECTORS = ("latest", "promoted")
+# However many versions fail their signature, the trusted keys are read from disk at most this often.
+KEY_REREAD_S = 30.0
+# A robot following `promoted` that got no answer for the alias (no trainer service yet) asks this often.
+ALIAS_ASK_RETRY_S = 5.0
 
 
 @dataclass
@@ -51,6 +68,9 @@ class WatcherCounters:
     swaps: int = 0
     refused_versions: int = 0
     refused: dict[str, str] = field(default_factory=dict)  # version → why
+    alias_changes: int = 0  # `promoted` alias changes heard (announced, or the answer to asking)
+    bad_alias_changes: int = 0
+    trusted_key_rereads: int = 0  # re-reads of the trusted keys after a signature did not verify
 
 
 class ModelWatcher:
@@ -66,7 +86,13 @@ class ModelWatcher:
         *,
         fetch_timeout_s: float = 10.0,
         device: str = "cpu",
+        trusted_keys_dir: Path | None = None,
+        key_reread_s: float = KEY_REREAD_S,
+        alias_ask_retry_s: float = ALIAS_ASK_RETRY_S,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """`trusted`: the keys trusted now; `trusted_keys_dir` (None: a fixed set) is where they are read
+        again after a signature failure."""
         from trainer.registry import store
 
         if selector not in SELECTORS:
@@ -75,7 +101,8 @@ class ModelWatcher:
         self.keys = keys
         self.policy_name = policy
         self.selector = selector
-        self.trusted = trusted
+        self.keyring = Keyring(trusted, trusted_keys_dir, min_reread_s=key_reread_s, clock=clock)
+        self.alias_ask_retry_s = alias_ask_retry_s
         self.registry_root = Path(registry_root) if registry_root else None
         self.cache_root = Path(cache_root)
         self.fetch_timeout_s = fetch_timeout_s
@@ -86,10 +113,29 @@ class ModelWatcher:
         self._load_lock = threading.Lock()  # one fetch/load at a time
         self._announced: dict[str, object] = {}  # version → ModelAnnouncement (verified or not yet)
         self._ready: dict[str, LoadedPolicy] = {}
+        self._alias = None  # the newest m2r.v1.AliasChange of `promoted` heard over Zenoh
+        self._alias_answered = threading.Event()  # asked and answered, or a change arrived: stop asking
+        self._untrusted: dict[str, int] = {}  # version refused for its signature → keyring generation then
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._subscriber = None
+        self._alias_subscriber = None
+
+    @property
+    def trusted(self) -> list:
+        """The public keys trusted now."""
+        return self.keyring.keys
+
+    @property
+    def follows_alias(self) -> bool:
+        return self.selector == "promoted" and self.session is not None
+
+    @property
+    def alias_answered(self) -> bool:
+        """Following the alias over Zenoh: whether the trainer service answered for it (set or not yet),
+        or a change arrived; until then it is asked again every alias_ask_retry_s."""
+        return self._alias_answered.is_set()
 
     # -- the network side ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -98,15 +144,21 @@ class ModelWatcher:
             self._subscriber = self.session.declare_subscriber(
                 self.keys.model_announce(self.policy_name), self._on_announcement
             )
-        self._worker = threading.Thread(target=self._prefetch, name="m2r-robot-models", daemon=True)
+        if self.follows_alias:
+            # Declared before the first query goes out, so no change falls between the answer and it.
+            self._alias_subscriber = self.session.declare_subscriber(
+                self.keys.model_alias(self.policy_name, "promoted"), self._on_alias_change
+            )
+        self._worker = threading.Thread(target=self._work, name="m2r-robot-models", daemon=True)
         self._worker.start()
 
     def close(self) -> None:
         self._stop.set()
         self._queue.put(None)
-        if self._subscriber is not None:
-            self._subscriber.undeclare()
-            self._subscriber = None
+        for sub in (self._subscriber, self._alias_subscriber):
+            if sub is not None:
+                sub.undeclare()
+        self._subscriber = self._alias_subscriber = None
         if self._worker is not None:
             self._worker.join(self.fetch_timeout_s + 5.0)
 
@@ -128,9 +180,66 @@ class ModelWatcher:
         if self.selector == "latest" or self.selector == ann.version:
             self._queue.put(ann.version)
 
-    def _prefetch(self) -> None:
+    def _on_alias_change(self, sample) -> None:
+        from trainer.registry.alias_wire import decode_alias_change
+
+        try:
+            change = decode_alias_change(sample.payload.to_bytes())
+        except M2RError as e:
+            self.counters.bad_alias_changes += 1
+            log.warning("ignoring a bad alias change on %s: %s", sample.key_expr, e)
+            return
+        if (change.policy, change.alias) != (self.policy_name, "promoted"):
+            return
+        self._alias_answered.set()
+        self._take_alias(change, "announced")
+
+    def _take_alias(self, change, how: str) -> None:
+        """Remember the alias change unless an already known one is newer; prefetch its version."""
+        with self._lock:
+            known = self._alias
+            if known is not None and change.changed_wall_ns < known.changed_wall_ns:
+                return  # e.g. the answer to asking, overtaken by a change announced meanwhile
+            self._alias = change
+            self.counters.alias_changes += 1
+        was = f", was {change.previous}" if change.previous else ""
+        log.info(
+            "%s/promoted is %s (%s: %s%s), from the next episode on",
+            change.policy,
+            change.version,
+            how,
+            change.action or "change",
+            was,
+        )
+        self._queue.put(change.version)
+
+    def _ask_alias(self) -> None:
+        """Ask the registry's server (the trainer service) for the alias, once it answers."""
+        from trainer.registry.alias_wire import query_alias
+        from trainer.registry.errors import FetchError
+
+        try:
+            change = query_alias(
+                self.session, self.keys, self.policy_name, "promoted", timeout_s=self.fetch_timeout_s
+            )
+        except FetchError as e:
+            log.info("%s; asking again in %.0f s", e, self.alias_ask_retry_s)
+            return
+        self._alias_answered.set()
+        if change is not None:
+            self._take_alias(change, "asked for")
+
+    def _work(self) -> None:
+        """The worker thread: asks for the alias until answered, prefetches what is announced."""
         while not self._stop.is_set():
-            version = self._queue.get()
+            asking = self.follows_alias and not self._alias_answered.is_set()
+            if asking:
+                self._ask_alias()
+                asking = not self._alias_answered.is_set()
+            try:
+                version = self._queue.get(timeout=self.alias_ask_retry_s if asking else None)
+            except queue.Empty:
+                continue
             if version is None:
                 return
             current = self.current
@@ -145,23 +254,66 @@ class ModelWatcher:
 
         if self.selector not in SELECTORS:
             return self.selector
+        if self.selector == "promoted":
+            return self._promoted()
         from_registry = None
         if self.registry_root is not None:
             try:
                 from_registry = aliases.resolve(self.registry_root, self.policy_name, self.selector)
             except RegistryError:
                 from_registry = None
-        if self.selector == "promoted":
-            return from_registry
         with self._lock:
             candidates = [v for v in self._announced if v not in self.counters.refused]
         if from_registry is not None:
             candidates.append(from_registry)
         return max(candidates, key=store.version_number) if candidates else None
 
+    def _promoted(self) -> str | None:
+        """The newer of the registry's promoted.json (if any) and the last change heard over Zenoh."""
+        from trainer.registry import aliases, store
+        from trainer.registry.errors import RegistryError
+
+        options: list[tuple[int, str]] = []
+        if self.registry_root is not None:
+            try:
+                record = aliases.read_alias(
+                    store.policy_dir(self.registry_root, self.policy_name), "promoted"
+                )
+            except RegistryError as e:
+                log.warning("ignoring the registry's promoted alias: %s", e)
+                record = None
+            if record is not None:
+                options.append((int(record.get("updated_wall_ns", 0)), record["version"]))
+        with self._lock:
+            heard = self._alias
+        if heard is not None:
+            options.append((heard.changed_wall_ns, heard.version))
+        return max(options)[1] if options else None
+
+    def _reconsider_untrusted(self) -> None:
+        """Versions refused for their signature are tried again once the trusted keys changed (read
+        again at most once per key_reread_s while any such version is waiting)."""
+        with self._lock:
+            if not self._untrusted:
+                return
+        self._reread_keys()
+        with self._lock:
+            for version, generation in list(self._untrusted.items()):
+                if generation < self.keyring.generation:
+                    del self._untrusted[version]
+                    self.counters.refused.pop(version, None)
+                    log.info("%s/%s: the trusted keys changed, trying it again", self.policy_name, version)
+
+    def _reread_keys(self) -> bool:
+        changed = self.keyring.reread()
+        self.counters.trusted_key_rereads = self.keyring.rereads
+        return changed
+
     def select(self) -> tuple[LoadedPolicy | None, bool]:
         """The policy for the next episode and whether it changed: the desired version if it loads, else
-        the current one (a refused version is not retried)."""
+        the current one (a refused version is not retried, unless it was refused for a signature and the
+        trusted keys changed since)."""
+        self._reconsider_untrusted()
         version = self.desired()
         current = self.current
         if version is None or (current is not None and version == current.version):
@@ -194,24 +346,51 @@ class ModelWatcher:
 
     def _load(self, version: str) -> LoadedPolicy | None:
         """Find, verify and build `version`; None (refused, counted) when anything is wrong with it."""
-        from trainer.registry.errors import FetchError
+        from trainer.registry.errors import FetchError, SignatureError
 
+        rereads = self.keyring.rereads
         try:
-            loaded = self._load_or_raise(version)
+            loaded = self._load_trusting_rotated_keys(version)
         except FetchError as e:
             self.counters.fetch_failures += 1
             log.warning("cannot fetch %s/%s yet: %s; will try again", self.policy_name, version, e)
             return None
+        except SignatureError as e:
+            reread = (
+                f" (also after re-reading {self.keyring.describe()})"
+                if self.keyring.rereads > rereads
+                else ""
+            )
+            self._refuse(version, f"{e}{reread}", untrusted=True)
+            return None
         except (M2RError, OSError, ValueError, TypeError, KeyError, RuntimeError) as e:
-            with self._lock:
-                self.counters.refused_versions += 1
-                self.counters.refused[version] = str(e)
-            log.error("REFUSED policy %s/%s: %s; keeping the current version", self.policy_name, version, e)
+            self._refuse(version, str(e))
             return None
         with self._lock:
-            if self.selector == "latest" or version == self.selector:
+            if self.selector in SELECTORS or version == self.selector:
                 self._ready[version] = loaded
         return loaded
+
+    def _load_trusting_rotated_keys(self, version: str) -> LoadedPolicy:
+        """A signature that does not verify may be by a key trusted since start: read the trusted keys
+        again (rate-limited) and, if they changed, verify once more."""
+        from trainer.registry.errors import SignatureError
+
+        try:
+            return self._load_or_raise(version)
+        except SignatureError:
+            if not self._reread_keys():
+                raise
+        log.info("%s/%s: verifying again with the re-read trusted keys", self.policy_name, version)
+        return self._load_or_raise(version)
+
+    def _refuse(self, version: str, why: str, *, untrusted: bool = False) -> None:
+        with self._lock:
+            self.counters.refused_versions += 1
+            self.counters.refused[version] = why
+            if untrusted:
+                self._untrusted[version] = self.keyring.generation
+        log.error("REFUSED policy %s/%s: %s; keeping the current version", self.policy_name, version, why)
 
     def _load_or_raise(self, version: str) -> LoadedPolicy:
         from trainer.registry import store
@@ -238,13 +417,13 @@ class ModelWatcher:
                     self.policy_name,
                     version,
                     self.cache_root,
-                    self.trusted,
+                    self.keyring.keys,
                     timeout_s=self.fetch_timeout_s,
                 )
                 self.counters.fetched += 1
         with self._lock:
             ann = self._announced.get(version)
         if ann is not None:
-            check_announcement(ann, (path / store.MANIFEST).read_bytes(), self.trusted)
-        mv = store.load_version(path, self.trusted, expect=expect)
+            check_announcement(ann, (path / store.MANIFEST).read_bytes(), self.keyring.keys)
+        mv = store.load_version(path, self.keyring.keys, expect=expect)
         return LoadedPolicy.from_model_version(mv, device=self.device)

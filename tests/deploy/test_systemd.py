@@ -49,6 +49,7 @@ EXPECTED = {
     "m2r-robot.service",
     "m2r-trainer.service",
     "m2r-trainer.timer",
+    "m2r-trainer-serve.service",
 }
 
 
@@ -145,6 +146,16 @@ def test_the_timer_runs_one_training_pass_hourly_and_catches_up() -> None:
     assert values(timer, "Timer", "Unit") == ["m2r-trainer.service"]
     assert values(timer, "Install", "WantedBy") == ["timers.target"]
     assert exec_start(REPO / "deploy" / "systemd" / "m2r-trainer.service")[-1] == "--once"
+
+
+def test_beside_the_timer_a_unit_serves_the_registry_with_the_same_config() -> None:
+    """Robots fetch files and ask for aliases between passes: `m2r trainer --serve-only`, always up."""
+    units = REPO / "deploy" / "systemd"
+    serve, once = exec_start(units / "m2r-trainer-serve.service"), exec_start(units / "m2r-trainer.service")
+    assert serve[-1] == "--serve-only" and serve[:-1] == once[:-1]  # the same command, config, certificate
+    unit = parse(units / "m2r-trainer-serve.service")
+    assert values(unit, "Service", "Restart") == ["on-failure"]
+    assert values(unit, "Install", "WantedBy") == ["multi-user.target"]
 
 
 def parses(args: list[str]) -> bool:

@@ -29,6 +29,7 @@ from services.master.settings import MasterSettings
 from tests.conftest import REPO, m2r_command, wait_until
 from tests.deploy.conftest import ConfigRouter, Deployment, router_command
 from tests.master.synthetic_rig import SyntheticRig
+from tests.trainer.conftest import POLICY, make_version
 
 KEYS = FleetKeys("lab")  # the fleet every deploy file names (checked in test_deploy_files)
 SETTLE_S = 1.0  # how long to keep listening for denied samples after the allowed ones arrived
@@ -171,6 +172,42 @@ def test_the_trainer_alone_publishes_and_serves_models(
     assert replies == [b"trainer's weights"]
 
 
+def test_the_trainer_alone_announces_and_answers_for_aliases(
+    deployment: Deployment, tls_router: ConfigRouter, tmp_path
+) -> None:
+    """The real `m2r models promote` on the trainer's installed config reaches the robot; the robot's
+    query for the alias is answered by the trainer's alias server, never by a station's queryable."""
+    from services.cli import main as cli
+    from trainer.registry import store
+    from trainer.registry.alias_wire import AliasServer, decode_alias_change
+
+    home = tmp_path / "registry"
+    make_version(home)
+    changes = Received()
+    key = KEYS.model_alias(POLICY, "promoted")
+    promote = ["models", "--home", str(home), "promote", "1", "--config", str(deployment.toml("trainer"))]
+    with (
+        deployment.session("robot-1") as robot,
+        deployment.session("trainer") as trainer,
+        deployment.session("station-1") as station,
+    ):
+        robot.declare_subscriber(key, changes)
+        server = AliasServer(trainer, KEYS, store.models_root(home), POLICY)
+        station.declare_queryable(
+            KEYS.model_aliases(POLICY), lambda q: q.reply(q.key_expr, b"station's alias")
+        )
+
+        def promoted() -> bool:  # the robot's subscription propagates asynchronously: promote again
+            assert cli.main(promote) == 0
+            return any(decode_alias_change(p).version == "v0001" for p in changes.payloads())
+
+        assert wait_until(promoted, 15.0, 0.5)
+        replies = list(robot.get(key, timeout=5.0))
+        server.close()
+    (answer,) = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+    assert decode_alias_change(answer).version == "v0001"  # the trainer's, not the station's
+
+
 # (writer, key) pairs the router must drop: nobody but the owner writes a key.
 DENIED = [
     ("station-1", KEYS.ack("station-1")),  # a station cannot acknowledge its own episodes
@@ -181,6 +218,8 @@ DENIED = [
     ("robot-1", KEYS.robot_status("robot-2")),
     ("ingest", KEYS.master_stream("station-1", "joints")),
     ("ingest", KEYS.model_announce("gaze")),
+    ("robot-1", KEYS.model_alias("gaze", "promoted")),  # a robot cannot promote for the fleet
+    ("dashboard", KEYS.model_alias("gaze", "promoted")),
     ("trainer", KEYS.master_stream("station-1", "events")),
     ("trainer", KEYS.ack("station-1")),
     ("station-3", KEYS.master_stream("station-3", "joints")),  # a fleet certificate no rule names
@@ -190,6 +229,7 @@ ALLOWED = [
     ("ingest", KEYS.ack("station-1")),
     ("ingest", KEYS.ingest_status()),
     ("trainer", KEYS.model_announce("gaze")),
+    ("trainer", KEYS.model_alias("gaze", "promoted")),
     ("robot-1", KEYS.robot_status("robot-1")),
 ]
 

@@ -79,6 +79,7 @@ def test_a_version_signed_by_an_untrusted_key_is_refused(home: Path, tmp_path: P
     w = ModelWatcher(None, KEYS, POLICY, "latest", [stranger.public], store.models_root(home), tmp_path / "c")
     assert w.select() == (None, False)
     assert "does not verify" in w.counters.refused["v0001"]
+    assert w.counters.trusted_key_rereads == 0  # a given set of keys has no directory to read again
 
 
 def test_a_malformed_version_selector_is_refused_up_front(home: Path, tmp_path: Path) -> None:

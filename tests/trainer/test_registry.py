@@ -265,16 +265,17 @@ def models(home: Path, *args: str) -> int:
     return cli.main(["models", "--home", str(home), *args])
 
 
-def test_cli_ls_show_promote_rollback(home: Path, capsys) -> None:
+def test_cli_ls_show_promote_rollback(router, home: Path, capsys) -> None:
     make_version(home)
     make_version(home, parent="v0001")
+    to_router = ("--connect", router.endpoint, "--fleet", "test")  # promote and rollback announce there
     assert models(home, "ls", "--json") == 0
     rows = json.loads(capsys.readouterr().out)
     assert [r["version"] for r in rows] == ["v0001", "v0002"]
     assert rows[1]["aliases"] == ["latest"] and rows[1]["parent_version"] == "v0001"
-    assert models(home, "promote", "1") == 0
+    assert models(home, "promote", "1", *to_router) == 0
     assert "'promoted' is now v0001" in capsys.readouterr().out
-    assert models(home, "promote", "latest", "--json") == 0
+    assert models(home, "promote", "latest", "--json", *to_router) == 0
     assert json.loads(capsys.readouterr().out)["previous"] == ["v0001"]
     assert models(home, "ls") == 0
     text = capsys.readouterr().out
@@ -288,9 +289,9 @@ def test_cli_ls_show_promote_rollback(home: Path, capsys) -> None:
     )
     assert models(home, "show", "v0002") == 0
     assert "verified, signed by" in capsys.readouterr().out
-    assert models(home, "rollback") == 0
+    assert models(home, "rollback", *to_router) == 0
     assert "'promoted' is now v0001" in capsys.readouterr().out
-    assert models(home, "rollback") == 2
+    assert models(home, "rollback", *to_router) == 2
     assert "first promoted" in capsys.readouterr().err
     assert models(home, "show", "v0042") == 2
     assert "no version v0042" in capsys.readouterr().err

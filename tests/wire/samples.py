@@ -147,6 +147,14 @@ def all_messages(jpeg: bytes = b"\xff\xd8fake-jpeg\xff\xd9") -> dict[str, object
             signature=b"\x01" * 64,
             signer_key_id="trainer-1",
         ),
+        "AliasChange": models_pb2.AliasChange(
+            policy="bottle-cap",
+            alias="promoted",
+            version="v0003",
+            previous="v0002",
+            changed_wall_ns=1_797_000_001_500_000_000,
+            action="promote",
+        ),
         "RobotStatus": robot_pb2.RobotStatus(
             robot_id="twin-1",
             stamp_wall_ns=1_797_000_002_000_000_000,

@@ -3,6 +3,10 @@
 latest.json     the newest version written (moved by write_version)
 promoted.json   the version robots should run, moved only by `promote` and `rollback`:
                 {"version": "v0003", "previous": ["v0001", "v0002"]}: rollback goes back one step
+
+Each record also says what moved it ("action": write, promote or rollback) and from where ("replaced":
+the version it pointed at before, "" for its first): what an alias change announces over Zenoh
+(trainer.registry.alias_wire).
 """
 
 from __future__ import annotations
@@ -42,7 +46,13 @@ def read_alias(pdir: Path, alias: str) -> dict[str, Any] | None:
 
 
 def write_alias_locked(
-    pdir: Path, alias: str, version: str, previous: list[str] | None = None
+    pdir: Path,
+    alias: str,
+    version: str,
+    previous: list[str] | None = None,
+    *,
+    action: str = "write",
+    replaced: str = "",
 ) -> dict[str, Any]:
     """Point `alias` at `version`; the caller holds store.policy_lock."""
     record = {
@@ -50,6 +60,8 @@ def write_alias_locked(
         "version": version,
         "previous": previous or [],
         "updated_wall_ns": time.time_ns(),
+        "action": action,
+        "replaced": replaced,
     }
     atomic_write_bytes(_path(Path(pdir), alias), (json.dumps(record, indent=1) + "\n").encode())
     return record
@@ -80,7 +92,8 @@ def promote(root: Path, policy: str, name: str, trusted: list[PublicKey]) -> dic
         if current is not None and current["version"] == version:
             return current
         previous = [*current["previous"], current["version"]] if current else []
-        return write_alias_locked(pdir, "promoted", version, previous)
+        replaced = current["version"] if current else ""
+        return write_alias_locked(pdir, "promoted", version, previous, action="promote", replaced=replaced)
 
 
 def rollback(root: Path, policy: str, trusted: list[PublicKey]) -> dict[str, Any]:
@@ -95,4 +108,6 @@ def rollback(root: Path, policy: str, trusted: list[PublicKey]) -> dict[str, Any
             raise RegistryError(f"policy {policy!r}: cannot roll back, {what}")
         target = current["previous"][-1]
         store.verify_version(pdir / target, trusted)
-        return write_alias_locked(pdir, "promoted", target, current["previous"][:-1])
+        return write_alias_locked(
+            pdir, "promoted", target, current["previous"][:-1], action="rollback", replaced=current["version"]
+        )

@@ -3,13 +3,21 @@
     m2r models ls [--json]                 every version of every policy (or --policy P), with aliases
     m2r models show V [--json]             one version in full, verified (V: v0003, 3, latest, promoted)
     m2r models verify V [--json]           signature + every file's sha256; exit 1 naming the bad file
-    m2r models promote V [--json]          point `promoted` at V (verified first)
-    m2r models rollback [--json]           point `promoted` back at the version promoted before
+    m2r models promote V [--json]          point `promoted` at V (verified first), then announce it
+    m2r models rollback [--json]           point `promoted` back at the version promoted before, announce it
     m2r models key [--json]                the trainer's public key (made on first use), to distribute
 
 --policy P picks the policy (needed only when the registry holds more than one). Versions are verified
 against M2R_HOME/keys: the trainer's own public key and keys/trusted/*.pub.
-Exit status: 0 ok; 1 a version failed verification; 2 bad usage, or no such policy or version.
+
+promote and rollback change the registry here, then put the change (m2r.v1.AliasChange) on
+m2r/<fleet>/models/<policy>/alias/promoted, so robots following `promoted` switch at their next episode.
+They reach the router as the trainer does: --config FILE (its [zenoh], e.g. /etc/m2r/trainer.toml: only
+the trainer's certificate may announce) and/or --connect ENDPOINT, --fleet F. Promoting the version
+already promoted changes nothing and announces it again.
+
+Exit status: 0 ok; 1 a version failed verification; 2 bad usage or configuration, or no such policy or
+version; 3 the alias changed here but no router was reachable, so running robots were not told.
 Only the standard library is imported at top level.
 """
 
@@ -21,10 +29,15 @@ import json
 import sys
 from pathlib import Path
 
+from services.common.cli_args import add_service_arguments
+
 EXIT_OK = 0
 EXIT_INVALID = 1
 EXIT_USAGE = 2
+EXIT_NOT_ANNOUNCED = 3
 COMMANDS = ("ls", "show", "verify", "promote", "rollback", "key")
+# An operator's command must not hang on a router that is down: the local change is made by then.
+ANNOUNCE_CONNECT_TIMEOUT_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,22 +47,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     common.add_argument("--policy", default=argparse.SUPPRESS, help="the policy (default: the only one)")
     common.add_argument("--json", action="store_true", help="print JSON")
+    announce = argparse.ArgumentParser(add_help=False)
+    add_service_arguments(announce)
     parser.add_argument("--home", type=Path, help="data directory (default: $M2R_HOME, else ./var)")
     parser.add_argument("--policy", help="the policy (default: the only one in the registry)")
     sub = parser.add_subparsers(dest="models_command", metavar="{" + ",".join(COMMANDS) + "}", required=True)
     sub.add_parser("ls", parents=[common], help="list versions and aliases", description="list versions")
+    told = " and announce it to the robots over Zenoh (--config/--connect: how to reach the router)"
     for name, text in (
         ("show", "everything about one version, verified"),
         ("verify", "check a version's signature and every file's sha256"),
         ("promote", "point the 'promoted' alias at a version (verified first)"),
     ):
-        p = sub.add_parser(name, parents=[common], help=text, description=text)
+        parents = [common, announce] if name == "promote" else [common]
+        description = text + told if name == "promote" else text
+        p = sub.add_parser(name, parents=parents, help=text, description=description)
         p.add_argument("version", help="v0003, 3, latest or promoted")
     sub.add_parser(
         "rollback",
-        parents=[common],
+        parents=[common, announce],
         help="'promoted' back to the previous promoted version",
-        description="point 'promoted' back at the version promoted before the current one",
+        description="point 'promoted' back at the version promoted before the current one" + told,
     )
     sub.add_parser(
         "key",
@@ -81,13 +99,19 @@ def run(args: argparse.Namespace) -> int:
             return _ls(root, args)
         policy = _pick_policy(root, args.policy)
         trusted = signing.trusted_keys(keys_dir)
+        if args.models_command in ("promote", "rollback"):
+            # The configuration is checked before the registry changes: a typo must not leave a change
+            # that was made but could not be announced.
+            common = _announce_config(args)
+            if common is None:
+                return EXIT_USAGE
         if args.models_command == "rollback":
             record = aliases.rollback(root, policy, trusted)
-            return _alias_done(policy, "rolled back", record, args.json)
+            return _alias_done(common, policy, "rolled back", record, args.json)
         version = aliases.resolve(root, policy, args.version)
         if args.models_command == "promote":
             record = aliases.promote(root, policy, version, trusted)
-            return _alias_done(policy, "promoted", record, args.json)
+            return _alias_done(common, policy, "promoted", record, args.json)
         path = store.policy_dir(root, policy) / version
         try:
             loaded = store.load_version(path, trusted)
@@ -246,12 +270,75 @@ def _show(root: Path, policy: str, loaded, as_json: bool) -> int:
     return EXIT_OK
 
 
-def _alias_done(policy: str, what: str, record: dict, as_json: bool) -> int:
+def _announce_config(args: argparse.Namespace):
+    """The common part of the config (fleet, [zenoh]) the alias change is announced with, flags applied;
+    None after printing what was wrong."""
+    import dataclasses
+
+    from services.common.config import load_service_config
+    from services.common.errors import M2RError
+    from services.common.keys import check_name
+    from trainer.settings import TrainerSettings
+
+    try:
+        # The trainer's TOML: announcing models is the trainer role's (deploy/zenoh/router.json5).
+        common = load_service_config(args.config, "trainer", TrainerSettings).common
+        if args.connect:
+            common.zenoh = dataclasses.replace(common.zenoh, connect=list(args.connect))
+        if args.fleet:
+            common.fleet = args.fleet
+        check_name("fleet", common.fleet)
+    except M2RError as e:
+        print(f"m2r models: bad configuration: {e}", file=sys.stderr)
+        return None
+    return common
+
+
+def _announce(common, policy: str, record: dict) -> tuple[str, str]:
+    """Put the alias change; (key, "") when it went out, else (key, why not)."""
+    import dataclasses
+
+    import zenoh
+
+    from services.common.errors import M2RError
+    from services.common.keys import FleetKeys
+    from services.common.session import open_session
+    from trainer.registry.alias_wire import alias_change, publish_alias_change
+
+    keys = FleetKeys(common.fleet)
+    key = keys.model_alias(policy, "promoted")
+    timeout_s = common.zenoh.connect_timeout_s
+    if timeout_s < 0 or timeout_s > ANNOUNCE_CONNECT_TIMEOUT_S:
+        timeout_s = ANNOUNCE_CONNECT_TIMEOUT_S
+    settings = dataclasses.replace(common.zenoh, connect_timeout_s=timeout_s)
+    try:
+        with open_session(settings) as session:
+            publish_alias_change(session, keys, alias_change(policy, "promoted", record))
+    except M2RError as e:
+        return key, str(e)
+    except zenoh.ZError as e:
+        return key, f"the put on {key} failed: {e}"
+    return key, ""
+
+
+def _alias_done(common, policy: str, what: str, record: dict, as_json: bool) -> int:
+    key, error = _announce(common, policy, record)
     if as_json:
-        _print_json({"policy": policy, **record})
+        _print_json({"policy": policy, **record, "announced": not error, "key": key, "error": error})
     else:
         print(f"{policy}: {what}, 'promoted' is now {record['version']}")
-    return EXIT_OK
+        if not error:
+            print(f"announced on {key}: robots following 'promoted' switch at their next episode")
+    if not error:
+        return EXIT_OK
+    print(
+        f"m2r models: {policy}'s 'promoted' is now {record['version']} in this registry, but the robots "
+        f"were NOT told: {error}. Robots that start later ask the trainer service for the alias; to tell "
+        f"the running ones, run `m2r models promote {record['version']}` again (same --config/--connect) "
+        "once the router is reachable.",
+        file=sys.stderr,
+    )
+    return EXIT_NOT_ANNOUNCED
 
 
 def _utc(wall_ns: int | None) -> str:

@@ -253,7 +253,7 @@ def write_version(
         final = pdir / version
         os.chmod(final, 0o555)
         fsync_dir(pdir)
-        aliases.write_alias_locked(pdir, "latest", version)
+        aliases.write_alias_locked(pdir, "latest", version, replaced=existing[-1] if existing else "")
     return final
 
 
