@@ -32,14 +32,19 @@ class Normalization:
     stats: dict[str, Stat] = field(default_factory=dict)
 
     @classmethod
-    def fit(cls, arrays: dict[str, np.ndarray | torch.Tensor]) -> Normalization:
-        """Stats over the leading axes of each (..., D) array."""
+    def fit(
+        cls, arrays: dict[str, np.ndarray | torch.Tensor], floors: dict[str, np.ndarray] | None = None
+    ) -> Normalization:
+        """Stats over the leading axes of each (..., D) array; `floors[name]` (D,) are the smallest
+        standard deviations that array's features may get."""
         stats = {}
         for name, value in arrays.items():
             a = np.asarray(value, dtype=np.float64)
             a = a.reshape(-1, a.shape[-1])
             std = a.std(axis=0)
             std = np.where(std < MIN_STD, 1.0, std)
+            if floors is not None and name in floors:
+                std = np.maximum(std, floors[name])
             stats[name] = Stat(a.mean(axis=0).tolist(), std.tolist())
         return cls(stats)
 

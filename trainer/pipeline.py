@@ -25,7 +25,7 @@ from services.common.errors import ConfigError
 from trainer import batch as K
 from trainer.loop import LoopConfig, TrainResult, seed_everything, train
 from trainer.policy import policy_config
-from trainer.policy_spec import SubtaskSpec, subtask_spec
+from trainer.policy_spec import STATE_READERS, SubtaskSpec, subtask_spec
 from trainer.profiles import Profile
 from trainer.registry import signing, store
 
@@ -36,6 +36,9 @@ log = logging.getLogger("m2r.trainer.pipeline")
 class SubtaskData:
     train: Dataset
     val: Dataset | None = None
+    # the training steps as the networks that read the state see them (trainer.policy_spec.STATE_READERS):
+    # state noise with corrective targets (trainer.dataset.augment); None: `train`
+    state_train: Dataset | None = None
 
 
 @dataclass
@@ -93,7 +96,9 @@ def train_policy(
         for role in spec.roles:
             name = spec.network_name(role)
             steps = spec.training_steps(role)
-            train_set = select_steps(data[spec.subtask].train, steps)
+            source = data[spec.subtask]
+            noisy = role in STATE_READERS and source.state_train is not None
+            train_set = select_steps(source.state_train if noisy else source.train, steps)
             val_set = select_steps(data[spec.subtask].val, steps)
             if train_set is None or len(train_set) == 0:
                 raise ConfigError(f"{name}: no {steps} steps to train on")

@@ -32,6 +32,7 @@ ROLE_KINDS: dict[str, str] = {
     "force": "force_net",
     "no_gaze": "no_gaze",
 }
+STATE_READERS = frozenset({"global", "no_gaze"})  # the roles whose networks take the robot state as input
 Route = Literal["global", "dual", "force", "no_gaze"]
 StepSubset = Literal["all", "global", "local"]
 ARMS: dict[str, str] = {"GraspBottle": "right", "GraspCap": "left", "Rotate": "left"}

@@ -14,9 +14,10 @@ the same crop in every profile. `network_config(kind)` turns a profile into a ne
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 from services.common.errors import ConfigError
+from trainer.dataset.augment import IdleSteps, StateNoise
 from trainer.networks.classifier import ClassifierConfig
 from trainer.networks.force_net import ForceNetConfig, WrenchTransformerConfig
 from trainer.networks.gaze_mdn import GazeMDNConfig
@@ -47,6 +48,10 @@ class Profile:
     transformer_ff_dim: int
     gaze_components: int = 8
     val_fraction: float = 0.1  # by episode (paper: 90/10)
+    # closed-loop robustness, ours (trainer.dataset.augment): waits left out, state noise with
+    # corrective targets for the networks that read the state
+    idle: IdleSteps = field(default_factory=IdleSteps)
+    state_noise: StateNoise = field(default_factory=StateNoise)
 
     def network_config(self, kind: str, *, with_wrench: bool = False):
         """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate)."""

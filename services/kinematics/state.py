@@ -6,6 +6,15 @@ frame, angles as extrinsic X-Y-Z (R = Rz(yaw)·Ry(pitch)·Rx(roll)), gripper_m t
 A gripper pointing down has roll near ±π, so a small motion can flip roll from +3.1 to −3.1: actions wrap
 their angle components to (-π, π], and the network sees each angle as (sin, cos), which has no jump.
 Every function takes leading batch dimensions.
+
+The angles describe the *state frame*: the tip frame turned STATE_FRAME_TURN_RAD about its own z (approach)
+axis. X-Y-Z angles are singular where the frame's x axis is vertical (pitch = ±90°), and the tip's x axis
+is vertical whenever the gripper approaches from the side, as the right arm does through all of
+GraspBottle: there (measured on the demonstrations) pitch sat at 89.6° ± 0.2°, roll and yaw each spread
+over ±π, and a 1 mm step carried up to ±1.5 rad of opposite roll and yaw, which no network can regress.
+The turned frame's x axis is the tip's y axis, horizontal in every subtask, so the angles stay regular.
+The turn is about the tool axis, so rotations between two states (safety's step limits, the Rotate
+tracker's turn about tool z) are the same in either frame.
 """
 
 from __future__ import annotations
@@ -29,6 +38,14 @@ ENCODE10_NAMES = (
     "gripper_m",
 )
 ANGLES = slice(3, 6)  # where roll, pitch, yaw sit in state7 and action7
+STATE_FRAME_TURN_RAD = np.pi / 2  # the state frame: the tip frame turned about its z axis (see above)
+_TIP_FROM_STATE_FRAME = np.array(
+    [
+        [np.cos(STATE_FRAME_TURN_RAD), -np.sin(STATE_FRAME_TURN_RAD), 0.0],
+        [np.sin(STATE_FRAME_TURN_RAD), np.cos(STATE_FRAME_TURN_RAD), 0.0],
+        [0.0, 0.0, 1.0],
+    ]
+)
 
 
 def state7_from_tip(base_from_tip, gripper_m) -> np.ndarray:
@@ -36,7 +53,7 @@ def state7_from_tip(base_from_tip, gripper_m) -> np.ndarray:
     pose = finite_array(base_from_tip, "base_from_tip", (4, 4))
     grip = finite_array(gripper_m, "gripper_m", ())
     batch = np.broadcast_shapes(pose.shape[:-2], grip.shape)
-    rpy = rpy_from_matrix(pose[..., :3, :3])
+    rpy = rpy_from_matrix(pose[..., :3, :3] @ _TIP_FROM_STATE_FRAME)
     parts = [pose[..., :3, 3], rpy, grip[..., None]]
     return np.concatenate([np.broadcast_to(p, batch + p.shape[-1:]) for p in parts], axis=-1)
 
@@ -45,7 +62,7 @@ def tip_from_state7(state7) -> tuple[np.ndarray, np.ndarray]:
     """(..., 7) state → (base_from_tip (..., 4, 4), gripper_m (...))."""
     s = finite_array(state7, "state7", (7,))
     base_from_tip = np.zeros((*s.shape[:-1], 4, 4))
-    base_from_tip[..., :3, :3] = matrix_from_rpy(s[..., ANGLES])
+    base_from_tip[..., :3, :3] = matrix_from_rpy(s[..., ANGLES]) @ _TIP_FROM_STATE_FRAME.T
     base_from_tip[..., :3, 3] = s[..., :3]
     base_from_tip[..., 3, 3] = 1.0
     return base_from_tip, s[..., 6].copy()

@@ -14,6 +14,7 @@ from services.kinematics.rotations import matrix_from_rpy
 from services.kinematics.state import (
     ENCODE10_NAMES,
     STATE7_NAMES,
+    STATE_FRAME_TURN_RAD,
     action7,
     apply_action7,
     decode10,
@@ -38,7 +39,9 @@ states = st.tuples(
 @given(state=states)
 def test_state7_round_trips_through_the_tip_pose(state):
     base_from_tip, gripper_m = tip_from_state7(state)
-    np.testing.assert_allclose(base_from_tip[:3, :3], matrix_from_rpy(state[3:6]), atol=0)
+    # the angles are the state frame's: the tip frame turned a quarter turn about its own z axis
+    turn = matrix_from_rpy([0.0, 0.0, STATE_FRAME_TURN_RAD])
+    np.testing.assert_allclose(base_from_tip[:3, :3] @ turn, matrix_from_rpy(state[3:6]), atol=1e-15)
     np.testing.assert_allclose(state7_from_tip(base_from_tip, gripper_m), state, atol=1e-9)
     np.testing.assert_allclose(decode10(encode10(state)), state, atol=1e-12)
 
@@ -48,7 +51,23 @@ def test_gripper_pointing_down_has_roll_near_pi():
     base_from_tip[:3, :3] = np.diag([1.0, -1.0, -1.0])  # tip z axis pointing at the table
     base_from_tip[:3, 3] = [0.4, -0.1, 0.2]
     state = state7_from_tip(base_from_tip, 0.05)
-    np.testing.assert_allclose(state, [0.4, -0.1, 0.2, PI, 0.0, 0.0, 0.05], atol=1e-15)
+    np.testing.assert_allclose(state, [0.4, -0.1, 0.2, PI, 0.0, -PI / 2, 0.05], atol=1e-15)
+
+
+def test_a_sideways_approach_is_far_from_the_angles_singularity():
+    """GraspBottle's grasp: tip z horizontal (the approach), tip x pointing down. In the tip frame's own
+    X-Y-Z angles that is pitch = 90°, where roll and yaw are undefined; the state frame keeps pitch at 0."""
+    approach = np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    x_axis = np.array([0.0, 0.0, -1.0])
+    base_from_tip = np.eye(4)
+    base_from_tip[:3, :3] = np.column_stack([x_axis, np.cross(approach, x_axis), approach])
+    state = state7_from_tip(base_from_tip, 0.05)
+    assert abs(state[4]) < 1e-9  # pitch
+    # a small turn about the approach axis is a small change of one angle, not ±π swings of two
+    nudged = base_from_tip.copy()
+    nudged[:3, :3] = base_from_tip[:3, :3] @ matrix_from_rpy([0.0, 0.0, 0.01])
+    step = action7(state, state7_from_tip(nudged, 0.05))
+    assert np.abs(step[3:6]).max() == pytest.approx(0.01, abs=1e-9)
 
 
 def test_encode10_layout():
@@ -86,7 +105,7 @@ def test_batches_broadcast_the_gripper():
     rng = np.random.default_rng(11)
     rpy = rng.uniform(-1, 1, (5, 3))
     base_from_tip = np.tile(np.eye(4), (5, 1, 1))
-    base_from_tip[:, :3, :3] = matrix_from_rpy(rpy)
+    base_from_tip[:, :3, :3] = matrix_from_rpy(rpy) @ matrix_from_rpy([0.0, 0.0, -STATE_FRAME_TURN_RAD])
     state = state7_from_tip(base_from_tip, 0.02)
     assert state.shape == (5, 7)
     np.testing.assert_allclose(state[:, 3:6], rpy, atol=1e-12)

@@ -119,9 +119,13 @@ def test_recorded_shards_make_batches_in_the_contract(recorded_home: Path, tmp_p
         assert a.mean(0).abs().max() < 1e-3
         table = ds.table
         ns = np.diff(table.t_ns)[np.diff(table.episode) == 0]
-        assert (ns == 100 * MS).all(), f"{subtask}: steps are not at 10 Hz"
-        same = np.diff(table.episode) == 0
-        assert np.allclose(action7(table.state7[:-1], table.state7[1:])[same], table.action7[:-1][same])
+        assert (ns % (100 * MS) == 0).all() and (ns > 0).all(), f"{subtask}: steps are not on the 10 Hz grid"
+        # the waits are left out (trainer.dataset.augment.IdleSteps): every kept step moves something
+        assert SMOKE.idle.moving(table.action7).all() and (ns > 100 * MS).any()
+        next_step = (np.diff(table.episode) == 0) & (np.diff(table.t_ns) == 100 * MS)
+        assert np.allclose(
+            action7(table.state7[:-1], table.state7[1:])[next_step], table.action7[:-1][next_step]
+        )
         sources = set(corpus.label_sources[subtask].values())
         assert sources == {"truth"}  # sim episodes carry ground-truth labels
     phase = corpus.train["GraspCap"].phase

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from services.ingest.catalog import Catalog, CatalogError, EpisodeRecord
 from trainer.dataset.episode import NO_TRUTH, DatasetError, EpisodeStreams, load_episode
 from trainer.dataset.steps import StepTable, concat, episode_steps
-from trainer.dataset.torch_data import StepDataset, fit_normalization
+from trainer.dataset.torch_data import NoisyStates, StepDataset, fit_normalization
 from trainer.labels.store import LABELLED_SUBTASK, read_labels
 from trainer.normalization import Normalization
 from trainer.pipeline import SubtaskData
@@ -114,13 +114,22 @@ class Corpus:
     normalization: Normalization
     label_sources: dict[str, dict[str, str]] = field(default_factory=dict)  # subtask → uid → source
     notes: list[str] = field(default_factory=list)
+    seed: int = 0  # the split's, also the state noise's (trainer.dataset.augment)
 
     @property
     def subtasks(self) -> list[str]:
         return list(self.train)
 
     def subtask_data(self) -> dict[str, SubtaskData]:
-        return {s: SubtaskData(self.train[s], self.val[s]) for s in self.train}
+        noise = self.profile.state_noise
+        return {
+            s: SubtaskData(
+                self.train[s],
+                self.val[s],
+                state_train=NoisyStates(self.train[s], noise, self.seed) if noise.enabled else None,
+            )
+            for s in self.train
+        }
 
     def provenance(self, *, parent_version: str = "") -> Provenance:
         records = list(self.episodes.values())
@@ -214,6 +223,8 @@ def build_corpus(
                 notes.append(f"{uid}: no {subtask} steps")
                 continue
             phase, known, source = episode_phase(home, uid, table, labels, rate_hz, notes)
+            moving = profile.idle.moving(table.action7)  # after labelling: labels index the whole table
+            table, phase = table.take(moving), phase[moving]
             if spec.route == "dual" and not known:
                 notes.append(f"{uid}: {subtask} left out, no global/local labels (see `m2r label`)")
                 continue
@@ -261,4 +272,5 @@ def build_corpus(
         normalization=normalization,
         label_sources=sources,
         notes=notes,
+        seed=seed,
     )

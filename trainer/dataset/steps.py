@@ -14,7 +14,7 @@ Steps keep their order; a step's index in its episode's table is what label file
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -45,6 +45,23 @@ class StepTable:
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
+
+    def take(self, rows: np.ndarray) -> StepTable:
+        """The steps at `rows` (indices or a boolean mask), in order; frames are kept whole, so
+        frame_index stays valid."""
+        pick = lambda a: a[rows]  # noqa: E731
+        return replace(
+            self,
+            episode=pick(self.episode),
+            step=pick(self.step),
+            t_ns=pick(self.t_ns),
+            frame_index=pick(self.frame_index),
+            gaze=pick(self.gaze),
+            state7=pick(self.state7),
+            action7=pick(self.action7),
+            wrench=pick(self.wrench),
+            truth=pick(self.truth),
+        )
 
     def episode_slice(self, uid: str) -> slice:
         """The rows of one episode (they are contiguous)."""

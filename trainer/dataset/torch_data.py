@@ -13,6 +13,7 @@ from torch.utils.data import Dataset
 
 from services.kinematics.state import encode10
 from trainer import batch as K
+from trainer.dataset.augment import StateNoise
 from trainer.dataset.steps import StepTable
 from trainer.networks.foveation import foveate
 from trainer.normalization import Normalization
@@ -32,16 +33,25 @@ def resolve_stat(normalization: Normalization, subtask: str, key: str) -> str:
     return scoped if scoped in normalization.stats or key not in normalization.stats else key
 
 
+# The smallest spread a state feature is normalised by (encode10's order: xyz m, sin/cos of 3 angles,
+# gripper m). A subtask holds some angles almost still, and dividing by their own spread turns a twitch into
+# a huge input: GraspBottle's sin(roll) varied by 3e-5 over the demonstrations, so the robot's 0.01 rad of
+# orientation error there read as ~2 standard deviations, 0.1 rad as 20, and the closed loop ran away.
+# With the floor, 0.1 of sin/cos (~6°), 1 cm or 5 mm of opening is one standard deviation at most.
+STATE_MIN_STD = np.array([0.01] * 3 + [0.1] * 6 + [0.005])
+
+
 def fit_normalization(tables: dict[str, StepTable]) -> Normalization:
     """Per-subtask stats of state (encode10), action and wrench, from (training) tables."""
-    arrays = {}
+    arrays, floors = {}, {}
     for subtask, table in tables.items():
         if not len(table):
             continue
         arrays[stat_name(subtask, K.STATE)] = encode10(table.state7)
+        floors[stat_name(subtask, K.STATE)] = STATE_MIN_STD
         arrays[stat_name(subtask, K.ACTION)] = table.action7
         arrays[stat_name(subtask, K.WRENCH)] = table.wrench.reshape(-1, table.wrench.shape[-1])
-    return Normalization.fit(arrays)
+    return Normalization.fit(arrays, floors)
 
 
 class StepDataset(Dataset):
@@ -128,3 +138,31 @@ class StepDataset(Dataset):
         """The same loss of predicting the training split's mean action (0 in normalised units)."""
         a = self.action if indices is None else self.action[indices]
         return float((a**2).mean()) if len(a) else float("nan")
+
+
+class NoisyStates(Dataset):
+    """A StepDataset whose state input is perturbed on a fraction of the steps, each with the corrective
+    target to the demonstrated next state (trainer.dataset.augment.StateNoise). Only for networks that
+    read the state; a fresh draw every time a step is read, seeded."""
+
+    def __init__(self, base: StepDataset, noise: StateNoise, seed: int = 0) -> None:
+        self.base = base
+        self.noise = noise
+        self.rng = np.random.default_rng([seed, 7])
+        self.phase = base.phase  # trainer.pipeline.select_steps splits by it
+        self.sigma7 = noise.sigma7(base.table.action7)
+        norm, subtask = base.normalization, base.subtask
+        self._state_stat = resolve_stat(norm, subtask, K.STATE)
+        self._action_stat = resolve_stat(norm, subtask, K.ACTION)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        item = self.base[i]
+        table = self.base.table
+        state7, action7 = self.noise.perturb(table.state7[i], table.action7[i], self.sigma7, self.rng)
+        norm = self.base.normalization
+        item[K.STATE] = norm.normalize(self._state_stat, torch.from_numpy(encode10(state7))).to(torch.float32)
+        item[K.ACTION] = norm.normalize(self._action_stat, torch.from_numpy(action7)).to(torch.float32)
+        return item
