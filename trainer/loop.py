@@ -35,7 +35,7 @@ import safetensors.torch
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDataset, default_collate
 from tqdm import tqdm
 
 from services.common.errors import ConfigError, M2RError
@@ -254,7 +254,12 @@ def _batches(
         else:
             sampler = range(env.rank, len(data), env.world_size)  # no padding: each sample counted once
         loader = DataLoader(
-            data, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers, drop_last=False
+            data,
+            batch_size=cfg.batch_size,
+            sampler=sampler,
+            num_workers=cfg.num_workers,
+            drop_last=False,
+            collate_fn=_collate,
         )
         return loader, len(loader)
     if isinstance(data, Sequence):
@@ -269,6 +274,12 @@ def _batches(
     if env.distributed:
         raise ConfigError("under DDP pass a map-style Dataset or a list of batches, not a one-shot iterable")
     return data, (len(data) if hasattr(data, "__len__") else None)
+
+
+def _collate(batch):
+    """A dataset that fetches whole batches (`__getitems__` returning a dict, e.g. trainer.dataset's
+    StepDataset) has collated them already; per-item datasets are collated as torch does."""
+    return batch if isinstance(batch, Mapping) else default_collate(batch)
 
 
 def _to_device(batch: Batch, device: torch.device) -> dict[str, Any]:

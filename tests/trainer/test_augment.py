@@ -116,3 +116,24 @@ def test_only_the_networks_that_read_the_state_train_on_noisy_states(recorded_ho
         role = name.split(".", 1)[1]
         assert (source is noisy) == (role in STATE_READERS), name
     assert "GraspCap.global" in seen and "GraspCap.local" in seen
+
+
+def test_a_batch_fetched_at_once_equals_the_collated_items(recorded_home, tmp_path):
+    from torch.utils.data import Subset, default_collate
+
+    from tests.trainer.conftest import copy_home
+    from trainer.dataset.build import build_corpus
+
+    corpus = build_corpus(copy_home(recorded_home, tmp_path / "home"), get_profile("smoke"), ("GraspCap",))
+    ds = corpus.train["GraspCap"]
+    rows = [5, 0, 17, 3, 3]
+    batched, items = ds.__getitems__(rows), default_collate([ds[i] for i in rows])
+    assert batched.keys() == items.keys()
+    for key in items:
+        assert batched[key].dtype == items[key].dtype and torch.equal(batched[key], items[key]), key
+    # through a Subset (trainer.pipeline.select_steps) and the state noise, still one batch of the rows
+    sub = Subset(NoisyStates(ds, StateNoise(fraction=1.0), seed=3), [1, 2, 4])
+    got = sub.__getitems__([0, 2])
+    assert got[K.STATE].shape == (2, K.STATE_DIM) and torch.equal(
+        got[K.FOVEA], ds.__getitems__([1, 4])[K.FOVEA]
+    )

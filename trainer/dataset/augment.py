@@ -19,12 +19,12 @@ what the demonstrations show only at the end, with no motion: the arm stopped fo
                 action, no-gaze); the images are not changed, so ε is a few typical steps: `scale` times
                 the actions' own spread per component.
 
-GraspBottle alone in the twin from validation starts (grasp judged by the sim's detector after 10 s), with
-the normalisation floor of trainer.dataset.torch_data: no noise 0/10 (the early close above); noise of
-fixed sizes (4 mm, 0.02 rad, 1 cm: 30× the spread of the orientation steps) learnt only the mean action;
-scale 3 on half the steps 5/10 and 3/15 (two splits); without gripper noise, or at scale 5, or on 80 % of
-the steps, 0-1 of 15; 40 epochs instead of 20, 0/15 (the remaining failures: the gripper closing a
-step or two early and pushing the bottle over, or the pads missing it).
+GraspBottle alone in the twin from 15 validation starts, ended by the subtask rule (services.robot.
+transitions) and judged by the sim's detector, all with the turned state frame (services.kinematics.state):
+plain 0/15; with the normalisation floor (trainer.dataset.torch_data) and the waits left out 4/15; with
+state noise too (scale 3 on half the steps, the defaults) 15/15; the same for 40 epochs instead of 20,
+6/15 (it overfits: closes a step early and pushes the bottle). Noise of fixed sizes (4 mm, 0.02 rad, 1 cm:
+30× the spread of the orientation steps) learnt only the mean action.
 """
 
 from __future__ import annotations

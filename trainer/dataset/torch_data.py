@@ -112,6 +112,15 @@ class StepDataset(Dataset):
         return int(self.action.shape[0])
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return self._rows(i)
+
+    def __getitems__(self, indices) -> dict[str, torch.Tensor]:
+        """A whole batch in one go, equal to collating the items (torch's DataLoader calls this with a
+        batch's indices; trainer.loop's collate passes the dict through): one gather per tensor instead of
+        per-item indexing, float conversion and stacking."""
+        return self._rows(torch.as_tensor(indices, dtype=torch.long))
+
+    def _rows(self, i: int | torch.Tensor) -> dict[str, torch.Tensor]:
         return {
             K.GLOBAL_VIEW: self.frames[self.frame_index[i]].to(torch.float32).div_(255.0),
             K.FOVEA: self.fovea[i].to(torch.float32).div_(255.0),
@@ -159,10 +168,16 @@ class NoisyStates(Dataset):
         return len(self.base)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        item = self.base[i]
-        table = self.base.table
-        state7, action7 = self.noise.perturb(table.state7[i], table.action7[i], self.sigma7, self.rng)
-        norm = self.base.normalization
-        item[K.STATE] = norm.normalize(self._state_stat, torch.from_numpy(encode10(state7))).to(torch.float32)
-        item[K.ACTION] = norm.normalize(self._action_stat, torch.from_numpy(action7)).to(torch.float32)
-        return item
+        return self._perturbed(self.base[i], i)
+
+    def __getitems__(self, indices) -> dict[str, torch.Tensor]:
+        return self._perturbed(self.base.__getitems__(indices), np.asarray(indices, dtype=np.int64))
+
+    def _perturbed(self, batch: dict[str, torch.Tensor], rows) -> dict[str, torch.Tensor]:
+        table, norm = self.base.table, self.base.normalization
+        state7, action7 = self.noise.perturb(table.state7[rows], table.action7[rows], self.sigma7, self.rng)
+        batch[K.STATE] = norm.normalize(self._state_stat, torch.from_numpy(encode10(state7))).to(
+            torch.float32
+        )
+        batch[K.ACTION] = norm.normalize(self._action_stat, torch.from_numpy(action7)).to(torch.float32)
+        return batch
