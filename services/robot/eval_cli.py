@@ -7,6 +7,8 @@
 policy when there are several). --ablation, when given, must be the ablation the version was trained
 with (it is recorded in the result). --record DIR writes every trial as an MCAP shard (the demos'
 schemas) and DIR/rollouts.rrd. --ceiling adds the scripted demonstrator's rows for the same starts.
+--until SUBTASK ends every trial when that subtask ends and scores only up to it: how one subtask's
+networks (`m2r train --subtask GraspBottle`) are tried in closed loop before a whole policy is trained.
 Exit status: 0 done; 1 the version does not verify; 2 bad usage, or no such policy or version.
 """
 
@@ -17,6 +19,11 @@ import sys
 from pathlib import Path
 
 ABLATIONS = ("none", "no-force", "no-da", "no-gaze")
+SUBTASK_NAMES = (
+    "GraspBottle",
+    "GraspCap",
+    "Rotate",
+)  # services.robot.transitions.SUBTASKS, without importing it
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--max-seconds", type=float, help="cap every subtask's time budget (s)")
+    parser.add_argument(
+        "--until",
+        choices=SUBTASK_NAMES,
+        default=SUBTASK_NAMES[-1],
+        help="end each trial when this subtask ends and score only up to it (e.g. a version trained with "
+        "`m2r train --subtask GraspBottle`); default: the whole task",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,7 +90,8 @@ def _run(args: argparse.Namespace) -> int:
     policy = _policy_name(root, args.policy_name)
     version = aliases.resolve(root, policy, args.policy)
     mv = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
-    loaded = LoadedPolicy.from_model_version(mv)
+    config_subtasks = E.EvalConfig(until=args.until).subtasks
+    loaded = LoadedPolicy.from_model_version(mv, subtasks=config_subtasks)
     if args.ablation is not None and args.ablation != loaded.ablation:
         trained = f"{policy}/{version} was trained with ablation {loaded.ablation!r}"
         print(f"m2r eval: {trained}, not {args.ablation!r}", file=sys.stderr)
@@ -93,6 +108,7 @@ def _run(args: argparse.Namespace) -> int:
         control_hz=settings.control_hz,
         limits=settings.safety.limits(),
         record_dir=args.record,
+        until=args.until,
     )
     starts = E.trial_starts(mv, home, args.bottle, args.trials, args.seed)
     with tqdm(total=len(starts), desc=f"eval {version} bottle {args.bottle}", file=sys.stderr) as bar:

@@ -131,6 +131,12 @@ class EvalConfig:
     control_hz: float = 10.0
     limits: object = None  # services.robot.safety.SafetyLimits (None: the defaults)
     record_dir: Path | None = None
+    until: str = SUBTASKS[-1]  # trials end when this subtask ends; later ones are not scored
+
+    @property
+    def subtasks(self) -> tuple[str, ...]:
+        """The subtasks scored: the task's, up to `until`."""
+        return SUBTASKS[: SUBTASKS.index(self.until) + 1]
 
 
 @dataclass
@@ -183,9 +189,9 @@ class Evaluation:
 
 
 def run_trial(
-    index: int, start: TrialStart, robot, runtime: PolicyRuntime, writer=None
+    index: int, start: TrialStart, robot, runtime: PolicyRuntime, writer=None, subtasks=SUBTASKS
 ) -> tuple[TrialResult, EpisodeResult]:
-    """One trial on a connected TwinRobot (`writer`: a RolloutWriter, or None)."""
+    """One trial on a connected TwinRobot (`writer`: a RolloutWriter, or None), scoring `subtasks`."""
     from services.sim.detectors import TaskMonitor
 
     before = robot.interventions.snapshot()
@@ -207,7 +213,7 @@ def run_trial(
     result = runtime.run_episode(
         on_step=trial_writer.step if trial_writer is not None else None, on_transition=on_transition
     )
-    if result.reached in SUBTASKS and result.reached not in judged:
+    if result.reached in subtasks and result.reached not in judged:
         monitor.end(result.reached)  # stopped mid-subtask (max steps): judged as it stands
     robot.on_tick = []
     o = monitor.outcome
@@ -216,7 +222,7 @@ def run_trial(
     for s in timed_out:
         if not o.success[s]:
             reasons[s] = f"{reasons[s]} (time budget)"
-    first_fail = next((s for s in SUBTASKS if not o.success[s]), None)
+    first_fail = next((s for s in subtasks if not o.success[s]), None)
     failure = f"{first_fail}: {reasons[first_fail]}" if first_fail else ""
     if trial_writer is not None:
         trial_writer.finish(all(cumulative.values()))
@@ -257,9 +263,11 @@ def evaluate(
     inference, steps = [], []
     try:
         with TwinRobot(config.bottle, control_hz=config.control_hz, limits=config.limits) as robot:
-            runtime = PolicyRuntime(robot, loaded, rule=config.rule, control_hz=config.control_hz)
+            runtime = PolicyRuntime(
+                robot, loaded, rule=config.rule, control_hz=config.control_hz, last_subtask=config.until
+            )
             for i, start in enumerate(starts):
-                trial, run = run_trial(i, start, robot, runtime, writer)
+                trial, run = run_trial(i, start, robot, runtime, writer, config.subtasks)
                 trials.append(trial)
                 inference.extend(run.inference_ms)
                 steps.extend(run.step_ms)
@@ -276,7 +284,9 @@ def evaluate(
         else "seeded draws from the bottle region of services/sim/layout.py"
     )
     return Evaluation(
-        result=summarize(loaded.version, config.bottle, loaded.ablation, config.seed, trials, inference),
+        result=summarize(
+            loaded.version, config.bottle, loaded.ablation, config.seed, trials, inference, config.subtasks
+        ),
         trials=trials,
         step_ms=steps,
         profile=loaded.profile,
@@ -285,7 +295,13 @@ def evaluate(
 
 
 def summarize(
-    version: str, bottle: str, ablation: str, seed: int, trials: list[TrialResult], inference_ms: list[float]
+    version: str,
+    bottle: str,
+    ablation: str,
+    seed: int,
+    trials: list[TrialResult],
+    inference_ms: list[float],
+    subtasks: tuple[str, ...] = SUBTASKS,
 ) -> robot_pb2.EvaluationResult:
     n = len(trials)
     result = robot_pb2.EvaluationResult(
@@ -295,13 +311,13 @@ def summarize(
         seed=seed,
         trials=n,
     )
-    for s in SUBTASKS:
+    for s in subtasks:
         result.subtasks.append(
             robot_pb2.SubtaskResult(
                 subtask=SUBTASK_ENUM[s], successes=sum(t.cumulative[s] for t in trials), trials=n
             )
         )
-    wins = sum(t.cumulative[SUBTASKS[-1]] for t in trials)
+    wins = sum(t.cumulative[subtasks[-1]] for t in trials)
     result.cumulative_success = wins / n if n else 0.0
     result.ci95_low, result.ci95_high = wilson_interval(wins, n)
     failures = Counter(reason_category(t.failure) for t in trials if t.failure)
@@ -422,17 +438,16 @@ def markdown_table(ev: Evaluation) -> str:
     r = ev.result
     n = r.trials
     cum = {SUBTASKS[i]: (s.successes / n if n else 0.0) for i, s in enumerate(r.subtasks)}
+    scored = list(cum)  # the task's subtasks up to where the trials ended (EvalConfig.until)
     ablation = r.ablation or "DA-force (full model)"
     lines = [
         f"## Evaluation of {r.policy_version} on bottle {r.bottle} ({ablation}), {n} trials, seed {r.seed}",
         "",
         "Cumulative success rate per subtask (a subtask counts only if it and every earlier one succeeded).",
         "",
-        "| Bottle index | GraspBottle | GraspCap | Rotate |",
-        "|---|---|---|---|",
-        f"| {r.bottle} — {r.policy_version}, {n} trials | "
-        + " | ".join(_pct(cum[s]) for s in SUBTASKS)
-        + " |",
+        "| Bottle index | " + " | ".join(scored) + " |",
+        "|---" * (len(scored) + 1) + "|",
+        f"| {r.bottle} — {r.policy_version}, {n} trials | " + " | ".join(_pct(cum[s]) for s in scored) + " |",
     ]
     if ev.ceiling is not None:
         c = ev.ceiling
@@ -443,14 +458,14 @@ def markdown_table(ev: Evaluation) -> str:
         ):
             lines.append(
                 f"| {r.bottle} — ceiling: {label}, {c['trials']} trials | "
-                + " | ".join(_pct(c[key][s]) for s in SUBTASKS)
+                + " | ".join(_pct(c[key][s]) for s in scored)
                 + " |"
             )
     if r.bottle in PAPER_CUMULATIVE:
         paper = PAPER_CUMULATIVE[r.bottle]
         lines.append(
             f"| {r.bottle} — paper, DA-force, {PAPER_TRIALS} trials | "
-            + " | ".join(_pct(p) for p in paper)
+            + " | ".join(_pct(p) for p in paper[: len(scored)])
             + " |"
         )
     step50, step99 = percentiles_ms(ev.step_ms)

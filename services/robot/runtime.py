@@ -58,14 +58,17 @@ class LoadedPolicy:
     model_version: object = field(repr=False, default=None)  # trainer.registry.store.ModelVersion
 
     @classmethod
-    def from_model_version(cls, mv, device: str = "cpu") -> LoadedPolicy:
-        """Build the networks of a loaded ModelVersion (ConfigError/RegistryError when it cannot run)."""
+    def from_model_version(
+        cls, mv, device: str = "cpu", subtasks: tuple[str, ...] = SUBTASKS
+    ) -> LoadedPolicy:
+        """Build the networks of a loaded ModelVersion (ConfigError/RegistryError when it cannot run
+        `subtasks`: a version trained with `m2r train --subtask GraspBottle` runs GraspBottle only)."""
         from services.common.errors import ConfigError
         from trainer.policy import Policy
 
         policy = Policy(mv, device=device)
         config = mv.config
-        missing = [s for s in SUBTASKS if s not in policy.subtasks]
+        missing = [s for s in subtasks if s not in policy.subtasks]
         if missing:
             raise ConfigError(f"{mv.path}: version {mv.version} has no policy for {', '.join(missing)}")
         ablations = {spec.get("ablation", "none") for spec in policy.subtasks.values()}
@@ -156,8 +159,11 @@ class PolicyRuntime:
         control_hz: float = 10.0,
         wall_period_s: float | None = None,
         max_steps: int | None = None,
+        last_subtask: str | None = None,
     ) -> None:
+        """`last_subtask`: end each episode when that subtask ends (None: run the whole task)."""
         self.robot = robot
+        self.last_subtask = last_subtask
         self.policy = policy
         self.rule = rule or TransitionRule()
         self.period_s = 1.0 / control_hz
@@ -201,7 +207,7 @@ class PolicyRuntime:
                     )
                     if on_transition is not None:
                         on_transition(transition)
-                    if tracker.done:
+                    if tracker.done or transition.ended == self.last_subtask:
                         outcome = "timeout" if transition.reason == "timeout" else "done"
                         break
             self.subtask = subtask = tracker.subtask

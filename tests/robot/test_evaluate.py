@@ -159,3 +159,27 @@ def test_the_demonstrations_through_this_runtime_grasp_bottle_and_cap() -> None:
     ceiling = E.demonstrator_ceiling("A", starts)
     assert ceiling["master"]["Rotate"] == 1.0 and ceiling["twin_replay"]["Rotate"] == 1.0
     assert ceiling["runtime"]["GraspBottle"] == 1.0 and ceiling["runtime"]["GraspCap"] >= 0.75
+
+
+def test_a_one_subtask_version_is_scored_until_that_subtask_ends(home: Path, tmp_path: Path) -> None:
+    """`m2r train --subtask GraspBottle` makes a version for GraspBottle only: the whole-task evaluation
+    refuses it, `--until GraspBottle` runs it and scores GraspBottle alone."""
+    from tests.trainer.conftest import make_version
+
+    make_version(home, subtasks=("GraspBottle",))
+    refused = run_eval(home, tmp_path / "whole")
+    assert refused.returncode == 2 and "no policy for GraspCap, Rotate" in refused.stderr
+    done = run_eval(home, tmp_path / "out", "--until", "GraspBottle")
+    assert done.returncode == 0, done.stderr
+    data = json.loads((tmp_path / "out" / "eval.json").read_text())
+    result = json_format.ParseDict(data, robot_pb2.EvaluationResult(), ignore_unknown_fields=True)
+    assert [s.trials for s in result.subtasks] == [2]
+    assert result.cumulative_success == result.subtasks[0].successes / 2
+    for trial in data["trial_results"]:
+        assert [t["ended"] for t in trial["transitions"]] == ["GraspBottle"]  # never went on to GraspCap
+        assert trial["failure"] == "" or trial["failure"].startswith("GraspBottle:")
+    table = (tmp_path / "out" / "eval.md").read_text()
+    assert (
+        "| Bottle index | GraspBottle |\n|---|---|" in table
+        and "paper, DA-force, 18 trials | 100.0 % |" in table
+    )
