@@ -9,7 +9,7 @@ takes them all through one router. A point N is sustained when:
     latency        publish→stored p99 < 200 ms (stamped by the station at put, read after the ingest's
                    store; the message completing an episode includes its commit) and end→Ack p99 < 200 ms
     bounded RSS    the ingest's peak RSS in the last 40 % of the run ≤ 1.15 × its peak before + 16 MB,
-                   and its inbox never held more than 32 MiB (no backlog building up)
+                   and no batch its writer thread drained (nor its reply inbox) held more than 32 MiB
 
 The baseline of this benchmark is the real-time offer itself: the stations' publish lateness says whether
 the load was offered at the rate claimed (the stations share the 2 cores with the ingest here).
@@ -65,10 +65,10 @@ def point(work: Path, tpl: Path, n: int, episodes: int) -> dict:
         "msgs_per_s": r["messages"] / max(episodes * Template.load(tpl).duration_s, 1e-9),
         "mb_per_s": r["bytes"] / 1e6 / max(episodes * Template.load(tpl).duration_s, 1e-9),
         "writer_cpu": ing["threads_cpu_s"].get("writer thread (Python)", 0.0) / max(ing["wall_s"], 1e-9),
-        # CPU per message by thread group (µs): the writer, zenoh-python's callback thread, Zenoh's own
+        # CPU per message by thread group (µs): the writer, the shard I/O threads, all of them
         "us_writer": 1e6 * ing["threads_cpu_s"].get("writer thread (Python)", 0.0) / max(cat["messages"], 1),
-        "us_callbacks": 1e6
-        * sum(v for k, v in ing["threads_cpu_s"].items() if k.startswith("Zenoh callbacks"))
+        "us_io": 1e6
+        * sum(v for k, v in ing["threads_cpu_s"].items() if k.startswith("shard I/O"))
         / max(cat["messages"], 1),
         "us_total": 1e6 * sum(ing["threads_cpu_s"].values()) / max(cat["messages"], 1),
         "ok": loss_ok and lat_ok and rss_ok,
@@ -137,12 +137,12 @@ def main() -> None:
         "load avg",
         "ingest µs/msg",
         "writer µs/msg",
-        "callbacks µs/msg",
+        "shard I/O µs/msg",
         "p50 ms",
         "p99 ms",
         "end→Ack p99 ms",
         "RSS max MB",
-        "inbox max MB",
+        "largest batch MB",
         "lost",
         "dups",
         "gaps refetched",
@@ -162,7 +162,7 @@ def main() -> None:
             p["load1"],
             p["us_total"],
             p["us_writer"],
-            p["us_callbacks"],
+            p["us_io"],
             p["lat_p50"],
             p["lat_p99"],
             p["ack_p99"],
@@ -194,11 +194,11 @@ def main() -> None:
         )
     us = sorted(p["us_total"] for p in points)[len(points) // 2]
     usw = sorted(p["us_writer"] for p in points)[len(points) // 2]
-    usc = sorted(p["us_callbacks"] for p in points)[len(points) // 2]
+    usi = sorted(p["us_io"] for p in points)[len(points) // 2]
     report.note(
         f"Paced in real time, a message costs the ingest {us:.0f} µs of CPU (median over the sweep; writer "
-        f"thread {usw:.0f} µs, zenoh-python's callback thread {usc:.0f} µs, the rest Zenoh's rx threads)"
-        + _burst_comparison(args.work)
+        f"thread {usw:.0f} µs, shard I/O threads {usi:.0f} µs, the rest Zenoh's rx threads and the commit "
+        "threads)" + _burst_comparison(args.work)
     )
     per_station = [(p["cpu_ingest"] / p["n"], 100 * p["writer_cpu"] / p["n"]) for p in points if p["ok"]]
     if per_station:
@@ -206,10 +206,11 @@ def main() -> None:
         wri = sorted(y for _, y in per_station)[len(per_station) // 2]
         report.note(
             f"Cost per station, measured at the sustained points: {ing:.1f} % of a core for the whole ingest "
-            f"process, {wri:.1f} % for its writer thread. The ingest's Python work runs under one GIL, so "
-            f"even with a free core it saturates near {100 / ing:.0f} stations (process) / {100 / wri:.0f} "
-            "(writer thread alone), an extrapolation of the measured per-station cost; on this shared "
-            "2-core machine the stations, the router and the neighbours take the rest."
+            f"process, {wri:.1f} % for its writer thread. The writer thread is the ingest's one serial "
+            f"stage, so with a free core for it the ingest saturates near {100 / wri:.0f} stations, and "
+            f"near {100 / ing:.0f} on one core for the whole process, an extrapolation of the measured "
+            "per-station cost; on this shared 2-core machine the stations, the router and the neighbours "
+            "take the rest."
         )
     try:
         from bench.plot import Panel, draw
@@ -248,7 +249,7 @@ def main() -> None:
                     "MB",
                     {
                         "RSS max": (ns, [p["rss_max_mb"] for p in points]),
-                        "inbox max": (ns, [p["queue_max_mb"] for p in points]),
+                        "largest batch": (ns, [p["queue_max_mb"] for p in points]),
                     },
                     logx=True,
                 ),
@@ -273,8 +274,9 @@ def _burst_comparison(work: Path) -> str:
         return "."
     return (
         f", against {burst:.0f} µs when the same messages arrive in a burst (transport benchmark, this run): "
-        "at real-time rates every sample wakes Zenoh's rx thread, the callback thread and the writer "
-        "thread's condition variable on its own, where a burst amortises those wake-ups over many samples."
+        "at real-time rates Zenoh's rx thread wakes for nearly every sample and each of the writer thread's "
+        "drains (one per 2 ms at most: services/ingest/service.py POLL_MIN_S) finds only the samples that "
+        "arrived since the last, where a burst fills whole batches."
     )
 
 

@@ -2,16 +2,21 @@
 
 m2r: services.ingest.shard_writer.ShardWriter, as the ingest drives it: one `write` per accepted message
 (decoded beforehand, as validation does), then `finish` (metadata, summary, fsync, rename, directory
-fsync), for several episodes of the recorded master episode. Baseline: the shard files it produced, read
-into memory first, written again with plain 1 MiB `write`s + fsync + close, one file per shard, into
-the same directory. The rate is shard bytes per second; runs alternate so both see the same load.
+fsync), for several episodes of the recorded master episode; its chunks are checksummed, compressed,
+hashed and written by the writer's shard I/O threads, as in the ingest. Baseline: the shard files it
+produced, read into memory first, written again with plain 1 MiB `write`s + fsync + close, one file per
+shard, into the same directory. The rate is shard bytes per second; runs alternate so both see the same
+load. CPU is measured per thread (the writing thread, the shard I/O threads); the profile runs with the
+chunk work inline on the writing thread, so one cProfile sees all of it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import cProfile
 import os
 import pstats
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -34,6 +39,37 @@ def _messages(rep: Replayer, episodes: int):
             msgs.append((stream, payload, m, m.header.seq, m.header.capture_wall_ns))
         out.append((uid, msgs))
     return out
+
+
+def _io_cpu_s() -> float:
+    """CPU seconds of the shard I/O threads so far."""
+    from services.ingest.shard_writer import io_thread_native_ids
+
+    ids = set(io_thread_native_ids())
+    return sum(
+        time.clock_gettime(time.pthread_getcpuclockid(t.ident))
+        for t in threading.enumerate()
+        if t.native_id in ids
+    )
+
+
+class _InlinePool:
+    """Stands in for the shard I/O pool while profiling: every chunk is written on the calling thread."""
+
+    def submit(self, task) -> None:
+        task()
+
+
+@contextlib.contextmanager
+def _inline_io():
+    from services.ingest import shard_writer
+
+    saved = shard_writer._io_pool
+    shard_writer._io_pool = _InlinePool  # called for the pool: an _InlinePool
+    try:
+        yield
+    finally:
+        shard_writer._io_pool = saved
 
 
 def write_mcap(directory: Path, episodes, chunk_bytes: int, profiler=None) -> tuple[float, list[Path]]:
@@ -89,9 +125,13 @@ def main() -> None:
     episodes = _messages(rep, n_eps)
     payload = sum(len(m[1]) for _, msgs in episodes for m in msgs)
     root = args.work / "disk"
-    mcap_t, plain_t, shard_bytes = [], [], 0
+    mcap_t, plain_t, shard_bytes, writer_cpu, io_cpu = [], [], 0, [], []
+    _io_cpu_s()  # starts the I/O threads outside the timing
     for r in range(reps):
+        c0, io0 = time.thread_time(), _io_cpu_s()
         dt, paths = write_mcap(root / f"mcap{r}", episodes, chunk)
+        writer_cpu.append(time.thread_time() - c0)
+        io_cpu.append(_io_cpu_s() - io0)
         blobs = [p.read_bytes() for p in paths]
         shard_bytes = sum(len(b) for b in blobs)
         mcap_t.append(dt)
@@ -99,7 +139,8 @@ def main() -> None:
         for p in paths:
             p.unlink()
     prof = cProfile.Profile()
-    write_mcap(root / "profiled", episodes[:2], chunk, prof)
+    with _inline_io():
+        write_mcap(root / "profiled", episodes[:2], chunk, prof)
     mcap_s, plain_s = sorted(mcap_t)[reps // 2], sorted(plain_t)[reps // 2]
     report.add(
         paired_row(
@@ -118,10 +159,18 @@ def main() -> None:
     report.tables.append(
         Table(
             f"Runs ({n_eps} episodes, {shard_bytes / 1e6:.0f} MB of shards, {payload / 1e6:.0f} MB payload)",
-            ["run", "MCAP s", "plain s", "MCAP MB/s", "plain MB/s"],
             [
-                [i + 1, m, p, shard_bytes / m / 1e6, shard_bytes / p / 1e6]
-                for i, (m, p) in enumerate(zip(mcap_t, plain_t, strict=True))
+                "run",
+                "MCAP s",
+                "plain s",
+                "MCAP MB/s",
+                "plain MB/s",
+                "writing thread CPU s",
+                "shard I/O CPU s",
+            ],
+            [
+                [i + 1, m, p, shard_bytes / m / 1e6, shard_bytes / p / 1e6, w, io]
+                for i, (m, p, w, io) in enumerate(zip(mcap_t, plain_t, writer_cpu, io_cpu, strict=True))
             ],
         )
     )
@@ -134,19 +183,28 @@ def main() -> None:
     top = sorted(groups.items(), key=lambda kv: -kv[1])
     report.tables.append(
         Table(
-            "ShardWriter time by component (cProfile, 2 episodes)",
+            "ShardWriter time by component (cProfile, 2 episodes, chunk work inline)",
             ["component", "s", "%"],
             [[k, v, 100 * v / total] for k, v in top if v / total >= 0.01],
         )
     )
-    python_share = sum(v for k, v in groups.items() if "Python" in k or k.startswith("ingest") or "enum" in k)
+    w_cpu, i_cpu = sorted(writer_cpu)[reps // 2], sorted(io_cpu)[reps // 2]
     if mcap_s > plain_s / 0.80:
+        python_share = sum(
+            v for k, v in groups.items() if "Python" in k or k.startswith("ingest") or "framing" in k
+        )
+        c_share = {
+            k: 100 * groups.get(k, 0.0) / total
+            for k in ("SHA-256 of the shard", "CRC32 (mcap)", "zstd compression")
+        }
         report.note(
-            f"The writer is CPU-bound, not disk-bound: {100 * python_share / total:.0f} % of its time is "
-            "Python-level record framing (mcap's Python writer and shard_writer's batching, per message), "
-            f"fsync {100 * groups.get('fsync', 0) / total:.0f} %, file writes "
-            f"{100 * groups.get('file writes', 0) / total:.0f} %; the plain write of the same bytes is "
-            "bound by the page cache and the device."
+            f"Median MCAP run {mcap_s:.3f} s against {plain_s:.3f} s for the plain write of the same bytes: "
+            f"the writing thread used {w_cpu:.3f} s CPU (record framing per message) and the shard I/O "
+            f"threads {i_cpu:.3f} s (per chunk: SHA-256 {c_share['SHA-256 of the shard']:.0f} %, CRC32 "
+            f"{c_share['CRC32 (mcap)']:.0f} %, zstd {c_share['zstd compression']:.0f} % of the profiled "
+            f"time; Python {100 * python_share / total:.0f} %), on top of the disk time both pay "
+            f"(fsync {100 * groups.get('fsync', 0) / total:.0f} % of the profile); the plain write "
+            "only copies into the page cache and waits for the device."
         )
     finish(report, args)
 

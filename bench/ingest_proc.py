@@ -4,14 +4,17 @@
 
 Nothing of the ingest is replaced; a few methods are wrapped to observe them:
 
-    --probe    Ingestor._store: publish→stored latency of every live message (time.time_ns() after the
-               store minus the capture_wall_ns the station stamped when it put the message; the message
-               that completes an episode includes the commit: finish, fsync, rename, catalog, Ack);
-               Ingestor._commit: commit durations; the inbox's queued bytes every 0.1 s
+    --probe    Ingestor.handle_samples: publish→stored latency of every live message (time.time_ns() once
+               its batch is written — the Ingestor's `stored_walls` hook — minus the capture_wall_ns the
+               station stamped when it put the message; commits run on the commit threads, so end→Ack is
+               measured by the stations); make_durable: commit durations (finish, fsync, rename,
+               catalog, Ack); the largest batch the writer thread drained (the Zenoh channel in front of
+               it holds at most queue_max_samples) and the inbox's queued bytes every 0.1 s
     --profile  cProfile on the writer thread (IngestService._writer), grouped by component
 
-Always: CPU time per thread (/proc/self/task/*/stat; Zenoh's Rust threads have names, the Python writer
-thread is told apart by its native id), the ingest's counters, the inbox's backpressure waits.
+Always: CPU time per thread (/proc/self/task/*/stat; Zenoh's Rust threads have names, the Python threads
+— writer, shard I/O, commit — are told apart by their native ids), the ingest's counters, the inbox's
+backpressure waits, the writer's batch sizes.
 Prints "ready" once subscribed; stops (like SIGINT) on "stop" or EOF on stdin, then writes OUT.json.
 """
 
@@ -32,14 +35,21 @@ from pathlib import Path
 
 from bench.common import short_func
 from services.common.config import CommonConfig, ServiceConfig, ZenohSettings
+from services.ingest import commit as commit_module
+from services.ingest import ingestor as ingestor_module
 from services.ingest.ingestor import Ingestor
 from services.ingest.service import IngestService
 from services.ingest.settings import IngestSettings
+from services.ingest.shard_writer import io_thread_native_ids
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-# Python-created threads are all "python" in /proc; in this process (main thread idle on stdin) that is
-# zenoh-python's callback dispatch: on_sample's payload.to_bytes() + Inbox.put.
-THREAD_NAMES = {"python": "Zenoh callbacks (Python: to_bytes, Inbox.put)"}
+# Python-created threads are all "python" in /proc; in this process (main thread idle on stdin), once the
+# writer, shard I/O and commit threads are told apart by id, that is zenoh-python's callback dispatch
+# (liveliness changes and resend replies: the demo streams go through a FIFO channel instead).
+THREAD_NAMES = {"python": "Zenoh callbacks (Python: replies, liveliness)"}
+WRITER = "writer thread (Python)"
+SHARD_IO = "shard I/O threads (CRC, zstd, SHA-256, writes)"
+COMMIT = "commit threads (fsync, rename, catalog, Ack)"
 
 
 def thread_cpu() -> list[tuple[int, str, float]]:
@@ -72,8 +82,10 @@ def group_of(filename: str, func: str) -> str:
             return "file writes"
         if "acquire" in f or "wait" in f or "sleep" in f:
             return "waiting for samples (idle)"
+        if "try_recv" in f or "to_bytes" in f:
+            return "zenoh receive (try_recv, to_bytes)"
         if "bytesio" in f or "_struct" in f:
-            return "mcap writer (Python)"
+            return "record framing (struct, BytesIO)"
         if "fromstring" in f or "serializetostring" in f or "parsefromstring" in f or "message" in f:
             return "protobuf (C: parse/serialize)"
         if "sqlite" in f or "execute" in f or "commit" in f:
@@ -83,7 +95,7 @@ def group_of(filename: str, func: str) -> str:
     if "/services/ingest/" in path:
         return "ingest: " + path.rsplit("/", 1)[-1].removesuffix(".py")
     if "/mcap/" in path:
-        return "mcap writer (Python)"
+        return "mcap records (Python)"
     if "/google/protobuf/" in path or "_pb2" in path:
         return "protobuf (Python side)"
     if path.endswith("threading.py") or path.endswith("queue.py"):
@@ -91,7 +103,7 @@ def group_of(filename: str, func: str) -> str:
     if "/sqlite3/" in path:
         return "catalog (SQLite)"
     if path.endswith("/enum.py"):
-        return "enum hashing (shard_writer's CompressionType dict keys)"
+        return "enum (Python)"
     if "/services/common/" in path:
         return "common: " + path.rsplit("/", 1)[-1].removesuffix(".py")
     return "other Python"
@@ -129,30 +141,27 @@ def main() -> None:
     latency = array("q")
     commits: list[float] = []
     queue_max = [0]
-    in_reply = [False]
     if args.probe:
-        store, on_reply, commit = Ingestor._store, Ingestor._on_reply, Ingestor._commit
+        handle_samples, make_durable = Ingestor.handle_samples, commit_module.make_durable
 
-        def _store(self, op, accepted):
-            store(self, op, accepted)
-            if not in_reply[0]:
-                latency.append(time.time_ns() - accepted.capture_wall_ns)
-
-        def _on_reply(self, item):
-            in_reply[0] = True
+        def _handle_samples(self, samples):
+            self.stored_walls = walls = []
             try:
-                on_reply(self, item)
+                handle_samples(self, samples)
             finally:
-                in_reply[0] = False
+                self.stored_walls = None
+            now = time.time_ns()
+            latency.extend(now - w for w in walls)
 
-        def _commit(self, op, status, reason=""):
+        def _make_durable(*a, **kw):
             t0 = time.perf_counter()
             try:
-                commit(self, op, status, reason)
+                return make_durable(*a, **kw)
             finally:
                 commits.append(time.perf_counter() - t0)
 
-        Ingestor._store, Ingestor._on_reply, Ingestor._commit = _store, _on_reply, _commit
+        Ingestor.handle_samples = _handle_samples
+        commit_module.make_durable = ingestor_module.make_durable = _make_durable
     prof = cProfile.Profile() if args.profile else None
     writer_tid = [0]
     writer = IngestService._writer
@@ -180,11 +189,12 @@ def main() -> None:
 
     def watch_queue() -> None:
         while not stop.wait(0.1):
-            queue_max[0] = max(queue_max[0], service._inbox.queued_bytes)
+            queue_max[0] = max(queue_max[0], service._inbox.queued_bytes, service.batch_max_bytes)
 
     watcher = threading.Thread(target=watch_queue, daemon=True)
     if args.probe:
         watcher.start()
+    io_tids = io_thread_native_ids()
     cpu0 = {tid: (comm, cpu) for tid, comm, cpu in thread_cpu()}
     t0 = time.monotonic()
     print("ready", flush=True)
@@ -193,8 +203,10 @@ def main() -> None:
             break
     wall = time.monotonic() - t0
     threads = collections.Counter()
+    named = {writer_tid[0]: WRITER, **dict.fromkeys(io_tids, SHARD_IO)}
+    named.update(dict.fromkeys(service._ingestor.commit_thread_native_ids, COMMIT))
     for tid, comm, cpu in thread_cpu():
-        name = "writer thread (Python)" if tid == writer_tid[0] else THREAD_NAMES.get(comm, comm)
+        name = named.get(tid) or THREAD_NAMES.get(comm, comm)
         threads[name] += cpu - cpu0.get(tid, (comm, 0.0))[1]
     stop.set()
     service.stop()
@@ -212,7 +224,10 @@ def main() -> None:
         "rejected": dict(snap.rejected),
         "events": dict(snap.events),
         "backpressure_waits": service.backpressure_waits,
-        "queue_max_bytes": queue_max[0],
+        "queue_max_bytes": max(queue_max[0], service.batch_max_bytes),
+        "batches": service.batches,
+        "batch_max_samples": service.batch_max_samples,
+        "batch_max_bytes": service.batch_max_bytes,
         "latency_ms": _percentiles(latency),
         "commit_s": commits,
         "profile": profile_summary(prof) if prof is not None else None,

@@ -6,7 +6,8 @@ zenoh-python subscriber (bench/raw_sub.py), reliable + BLOCK, shared memory off,
 m2r: the same stations, now speaking the delivery protocol, burst to the real ingest (bench/ingest_proc.py
 = IngestService with production settings), which validates, dedupes, writes MCAP shards, fsyncs, renames,
 catalogues and acks. Goodput = payload bytes of complete committed episodes / (first put → last Ack).
-Loss and duplicates are read back from the catalog. A third run profiles the ingest's writer thread.
+Loss and duplicates are read back from the catalog. A third run profiles the ingest's writer thread
+(cProfile: Python-level costs are inflated; the shard I/O and commit threads are not in it).
 """
 
 from __future__ import annotations
@@ -151,14 +152,26 @@ def main() -> None:
     )
     per_msg_us = 1e6 * writer_cpu / max(msgs, 1)
     ceiling = 1e6 / per_msg_us if per_msg_us else 0.0
+    io_us = 1e6 * sum(v for k, v in threads.items() if k.startswith("shard I/O")) / max(msgs, 1)
+    rx_us = 1e6 * sum(v for k, v in threads.items() if k.startswith("rx-")) / max(msgs, 1)
+    raw_us = 1e6 * raws[0]["cpu"]["sub"] / 100 * raws[0]["seconds"] / max(raws[0]["messages"], 1)
     report.note(
-        f"The ingest's writer thread used {writer_cpu:.2f} s CPU for {msgs} messages "
-        f"({per_msg_us:.1f} µs each, {100 * writer_cpu / busy:.0f} % of the run's wall time; "
-        f"all ingest threads {total_cpu:.2f} s): one Python thread does validate + decode + dedupe + MCAP "
-        f"for every message under the GIL, so it caps the ingest near {ceiling / 1e3:.0f} k msg/s on an idle "
-        f"core, whatever the transport does. The raw subscriber only takes the bytes "
-        f"({1e6 * raws[0]['cpu']['sub'] / 100 * raws[0]['seconds'] / max(raws[0]['messages'], 1):.1f} µs "
-        f"CPU per message)."
+        f"The ingest used {1e6 * total_cpu / max(msgs, 1):.1f} µs of CPU per message over all its threads: "
+        f"the writer thread {per_msg_us:.1f} µs (draining the FIFO channel, validating the header, dedupe, "
+        f"framing the MCAP records; {100 * writer_cpu / busy:.0f} % of the run's wall time), the shard "
+        f"I/O threads {io_us:.1f} µs (CRC32, zstd, SHA-256 and the writes of the shard, whose Foxglove "
+        f"image channels copy every JPEG), Zenoh's rx threads {rx_us:.1f} µs; the raw "
+        f"subscriber only takes the bytes ({raw_us:.1f} µs). With a whole core the writer thread alone "
+        f"would pass ~{ceiling / 1e3:.0f} k msg/s."
+    )
+    mc, rc = m2rs[len(m2rs) // 2]["cpu"], raws[len(raws) // 2]["cpu"]
+    report.note(
+        f"CPU during the runs, % of one core: m2r run ingest {mc['ingest']:.0f}, stations "
+        f"{mc['stations']:.0f}, router {mc['router']:.0f}, other users {mc['others']:.0f} (load "
+        f"{mc['load1']:.1f}); raw run subscriber {rc['sub']:.0f}, stations {rc['stations']:.0f}, router "
+        f"{rc['router']:.0f}, other users {rc['others']:.0f}; of the machine's {100 * _cores()} %. Stations, "
+        "router and receiver share these cores, so where they are full the goodput ratio is bounded by the "
+        "CPU the whole pipeline spends per message in each run, the receiver's share included."
     )
     # CPU-normalised: what each receiving side spends per message, independent of how much CPU the shared
     # machine happened to give it during its run.
@@ -199,6 +212,12 @@ def mix(tpl) -> str:
         f"{s} {counts[s] / tpl.duration_s:.3g}/s × {sizes[s] / counts[s]:.0f} B" for s in counts
     )
     return f"{streams}; {per_s / 1e3:.0f} kB/s, {len(tpl.messages) / tpl.duration_s:.0f} msg/s"
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0))
 
 
 if __name__ == "__main__":

@@ -80,6 +80,16 @@ class Counters:
             if name == "bytes_written":
                 self._bytes_written += n
 
+    def add_written(self, written: list[tuple[str, int, int]]) -> None:
+        """messages_written and bytes_written of several stations, (station, messages, bytes) each, under
+        one lock (a batch's worth)."""
+        with self._lock:
+            for station, messages, nbytes in written:
+                counts = self._station(station)
+                counts.messages_written += messages
+                counts.bytes_written += nbytes
+                self._bytes_written += nbytes
+
     def bump(self, name: str, n: int = 1) -> None:
         with self._lock:
             self._events[name] += n

@@ -1,12 +1,15 @@
-"""The queue between Zenoh's callbacks and the ingest's writer thread, bounded in bytes.
+"""The queue between Zenoh's callbacks (and the commit threads) and the ingest's writer thread.
 
-Buffering choice: Zenoh callbacks only enqueue. Data items (live samples, resend replies) count their
-payload bytes against `max_bytes`; when the writer thread falls that far behind, the enqueuing callback
-waits, which holds Zenoh's delivery thread for this session and pushes back through the router to the
-masters' publishers (they publish with congestion control BLOCK, so nothing is dropped; the masters'
-spools absorb the wait). Control items (liveliness changes, finished queries) are tiny and never wait.
-After `close()` nothing waits and new items are dropped: the service is stopping, and whatever was not
-written stays in the masters' spools because it was never acknowledged.
+Live samples do not come through here: the writer thread drains them from the subscriber's FIFO channel
+(services/ingest/service.py). This queue carries what arrives by callback — resend replies, finished
+queries, liveliness changes — and the commit threads' outcomes.
+
+Buffering choice: callbacks only enqueue. Data items (resend replies) count their payload bytes against
+`max_bytes`; when the writer thread falls that far behind, the enqueuing callback waits, which holds
+Zenoh's delivery thread for this session and pushes back through the router to the masters (nothing is
+dropped; the masters' spools absorb the wait). Control items are tiny and never wait. After `close()`
+nothing waits and new items are dropped: the service is stopping, and whatever was not written stays in
+the masters' spools because it was never acknowledged.
 """
 
 from __future__ import annotations
@@ -65,6 +68,23 @@ class Inbox:
             self._bytes -= size
             self._cond.notify_all()
             return item
+
+    def drain(self) -> list[Any]:
+        """Every queued item, oldest first, without waiting."""
+        with self._cond:
+            if not self._items:
+                return []
+            items = [item for item, _ in self._items]
+            self._items.clear()
+            self._bytes = 0
+            self._cond.notify_all()
+            return items
+
+    def wait(self, timeout_s: float) -> None:
+        """Return when an item is queued (or at once if one is), after `timeout_s`, or once closed."""
+        with self._cond:
+            if not self._items and not self._closed:
+                self._cond.wait(timeout_s)
 
     def close(self) -> None:
         with self._cond:

@@ -1,14 +1,20 @@
 """The writer thread's logic, with Zenoh kept behind a small `Transport`: accept, dedupe, resend, commit.
 
-Everything here runs on one thread (the service's writer thread), so episode state needs no locks.
-It implements the ingest half of docs/delivery.md:
+Everything here runs on one thread (the service's writer thread), so episode state needs no locks; the
+durable steps of a commit may run on commit threads (commit.py), which get an episode's shard writer
+only once it has left the open set. It implements the ingest half of docs/delivery.md:
 
-- a live sample is validated (validate.py), then dropped as a duplicate, rejected as `seq_backwards`,
-  or written to its episode's partial shard (the first message of an unknown episode opens it);
+- live samples come in batches (`handle_samples`, one per drain of the subscriber's channel); each is
+  validated (validate.py), then dropped as a duplicate, rejected as `seq_backwards`, or written to its
+  episode's partial shard (the first message of an unknown episode opens it). The common case is checked
+  and stored inline by the batched path (batch.py, a base of Ingestor); every other sample takes
+  `_on_live` here, which applies each rule in full and names the reason of a reject;
 - once an episode's end (or abort) event is known, its missing seqs are asked from the master's spool
   every `resend_retry_s` (an aborted episode's spool is also probed past the highest seq seen, and it is
   committed once a round brings nothing new);
-- complete → metadata, finish, fsync, rename, fsync dir, catalog row, and only then `Ack`;
+- complete → metadata, finish, fsync, rename, fsync dir, catalog row, and only then `Ack` (commit.py:
+  inline, or on the service's commit threads, whose outcome comes back as a `Committed` item; until then
+  the episode is "committing" and its late samples are counted like those of a catalogued one);
 - an episode whose station has no liveliness token and no traffic for `abandon_after_s` (while the
   ingest itself is connected) is committed as `aborted` (`recovered` if it was rebuilt after a crash),
   with its exact loss; one that gets no new message for `stall_after_s` is given up the same way;
@@ -33,8 +39,18 @@ from m2r.v1 import delivery_pb2
 from services.common import wire
 from services.common.errors import WireError
 from services.common.keys import STREAMS
-from services.ingest.catalog import Catalog, CatalogError, EpisodeRecord, record_to_metadata
-from services.ingest.commit import build_record, log_commit, record_of_finished_shard
+from services.ingest.batch import BatchPath
+from services.ingest.catalog import Catalog, CatalogError, EpisodeRecord
+from services.ingest.commit import (
+    CommitContext,
+    CommitJob,
+    CommitPool,
+    Committed,
+    ack_bytes,
+    build_record,
+    make_durable,
+    record_of_finished_shard,
+)
 from services.ingest.counters import Counters, RejectLog
 from services.ingest.episode import Episode
 from services.ingest.items import Alive, Live, QueryDone, Reply, Transport
@@ -45,17 +61,12 @@ from services.ingest.validate import Accepted, Limits, validate_live, validate_r
 
 log = logging.getLogger("m2r.ingest")
 
-STATUS_ENUM = {
-    "committed": delivery_pb2.EpisodeStatus.EPISODE_STATUS_COMMITTED,
-    "aborted": delivery_pb2.EpisodeStatus.EPISODE_STATUS_ABORTED,
-    "recovered": delivery_pb2.EpisodeStatus.EPISODE_STATUS_RECOVERED,
-}
 MAX_RANGES_PER_QUERY = 4096
 REACK_INTERVAL_S = 1.0
 CONNECTIVITY_CHECK_S = 0.5
 
 
-@dataclass
+@dataclass(eq=False)  # hashed by identity (handle_samples keys its per-batch counts by it)
 class _Open:
     """An open episode: its state, its partial shard and its resend rounds."""
 
@@ -66,7 +77,7 @@ class _Open:
     round_new: int = 0  # new messages the current resend round brought
 
 
-class Ingestor:
+class Ingestor(BatchPath):
     def __init__(
         self,
         settings: IngestSettings,
@@ -78,7 +89,11 @@ class Ingestor:
         ingest_id: str,
         wall_ns: Callable[[], int] = time.time_ns,
         mono_s: Callable[[], float] = time.monotonic,
+        post_committed: Callable[[Committed], object] | None = None,
     ) -> None:
+        """`post_committed` given: commits run on a CommitPool, which hands each outcome to it (the
+        service puts it in the writer thread's inbox, and it comes back through `handle`); None: commits
+        run inline."""
         self.settings = settings
         self.fleet = fleet
         self.home = home
@@ -96,6 +111,14 @@ class Ingestor:
         self._reject_log = RejectLog(log)
         self._open: dict[str, _Open] = {}
         self._closed: dict[str, tuple[str, str, str]] = {}  # uid → (station, status, sha256)
+        self._committing: dict[str, str] = {}  # uid → station, handed to the commit threads
+        self._routes = {}  # batch.py's per-key cache
+        self._post_committed = post_committed
+        self._commit_ctx = CommitContext(home, transport, counters, wall_ns, mono_s)
+        self._commit_pool: CommitPool | None = None
+        # Set to a list by a measuring harness (bench/ingest_proc.py): every live message stored gets its
+        # capture_wall_ns appended, once its batch is written.
+        self.stored_walls: list[int] | None = None
         self._last_ack_s: dict[str, float] = {}
         self._alive: dict[str, bool] = {}
         self._alive_seen_s: dict[str, float] = {}
@@ -124,9 +147,20 @@ class Ingestor:
             self._open[episode.uid] = _Open(episode, writer)
             self.counters.add(episode.station, "episodes_open")
             self.counters.bump("partials_recovered")
+        if self._post_committed is not None:
+            self._commit_pool = CommitPool(self._commit_ctx, self._post_committed)
+
+    @property
+    def commit_thread_native_ids(self) -> list[int]:
+        return list(self._commit_pool.native_ids) if self._commit_pool is not None else []
 
     def shutdown(self) -> None:
-        """Stop without finishing anything: open episodes stay `.partial` for the next start's recovery."""
+        """Stop without finishing anything: open episodes stay `.partial` for the next start's recovery.
+
+        Commits already decided are completed (and acked) first."""
+        if self._commit_pool is not None:
+            self._commit_pool.close()
+            self._commit_pool = None
         for op in self._open.values():
             try:
                 op.writer.close()
@@ -142,9 +176,9 @@ class Ingestor:
         return {uid: op.episode for uid, op in self._open.items()}
 
     # -- items --------------------------------------------------------------------------------------
-    def handle(self, item: Live | Reply | QueryDone | Alive) -> None:
+    def handle(self, item: Live | Reply | QueryDone | Alive | Committed) -> None:
         if isinstance(item, Live):
-            self._on_live(item)
+            self.handle_samples(((item.key, item.encoding, item.payload),))  # batch.py
         elif isinstance(item, Reply):
             self._on_reply(item)
         elif isinstance(item, QueryDone):
@@ -152,24 +186,23 @@ class Ingestor:
         elif isinstance(item, Alive):
             self._alive[item.station] = item.alive
             self._alive_seen_s[item.station] = self._mono_s()
+        elif isinstance(item, Committed):
+            self._on_committed(item)
 
     def _reject(self, error: WireError, station: str | None) -> None:
         self.counters.reject(error.reason, station)
         self._reject_log(error.reason, station, str(error))
 
-    def _on_live(self, item: Live) -> None:
+    def _on_live(self, key: str, encoding: str, payload: bytes) -> None:
+        """One live sample, every rule applied in full (the reference path)."""
         try:
-            accepted = validate_live(
-                item.key, item.encoding, item.payload, self._wall_ns(), self.fleet, self._limits
-            )
+            accepted = validate_live(key, encoding, payload, self._wall_ns(), self.fleet, self._limits)
         except WireError as e:
             # A station that is not accepted gets no counters of its own (names are unbounded).
-            self._reject(
-                e, None if e.reason in ("unknown_station", "unknown_stream") else _station_of(item.key)
-            )
+            self._reject(e, None if e.reason in ("unknown_station", "unknown_stream") else _station_of(key))
             return
         uid, station = accepted.episode_uid, accepted.station
-        if uid in self._closed:
+        if uid in self._closed or uid in self._committing:
             self._on_closed_episode(accepted)
             return
         op = self._open.get(uid) or self._open_episode(station, uid)
@@ -198,7 +231,7 @@ class Ingestor:
         except WireError as e:
             self._reject(e, station)
             return
-        self._store(op, accepted)
+        self._store(op, accepted, live=True)
 
     def _on_reply(self, item: Reply) -> None:
         op = self._open.get(item.episode_uid)
@@ -262,7 +295,9 @@ class Ingestor:
         op.round_new = 0
 
     def _on_closed_episode(self, accepted: Accepted) -> None:
-        station, status, sha = self._closed[accepted.episode_uid]
+        """A sample of an episode catalogued, or being committed (no Ack yet: it follows the commit)."""
+        closed = self._closed.get(accepted.episode_uid)
+        station = closed[0] if closed is not None else self._committing[accepted.episode_uid]
         if station != accepted.station:
             self._reject(
                 WireError(
@@ -272,10 +307,14 @@ class Ingestor:
             )
             return
         self.counters.bump("late_messages")
-        if accepted.stream == "events" and accepted.message.WhichOneof("kind") in ("end", "abort"):
+        if (
+            closed is not None
+            and accepted.stream == "events"
+            and accepted.message.WhichOneof("kind") in ("end", "abort")
+        ):
             now = self._mono_s()
             if now - self._last_ack_s.get(accepted.episode_uid, -1e9) >= REACK_INTERVAL_S:
-                self._ack(station, accepted.episode_uid, status, sha)
+                self._ack(station, accepted.episode_uid, closed[1], closed[2])
 
     # -- storing ------------------------------------------------------------------------------------
     def _open_episode(self, station: str, uid: str) -> _Open | None:
@@ -297,16 +336,16 @@ class Ingestor:
         log.info("episode %s of %s opened: %s", uid, station, writer.path)
         return op
 
-    def _store(self, op: _Open, accepted: Accepted) -> None:
+    def _store(self, op: _Open, accepted: Accepted, *, live: bool = False) -> None:
         ep = op.episode
         stream, seq = accepted.stream, accepted.seq
         try:
             op.writer.write(stream, accepted.payload, accepted.message, seq, accepted.capture_wall_ns)
         except OSError as e:
-            log.error("writing %s failed: %s; the episode is dropped unacknowledged", op.writer.path, e)
-            self.counters.bump("write_errors")
-            self._drop(op)
+            self._write_failed(op, e)
             return
+        if live and self.stored_walls is not None:
+            self.stored_walls.append(accepted.capture_wall_ns)
         ep.store(
             stream,
             seq,
@@ -322,6 +361,11 @@ class Ingestor:
             self._commit(op, "committed")
         elif ep.ended == "abort" and ep.end_last_seq is not None and ep.is_complete():
             self._commit(op, "aborted", ep.abort_reason or "aborted by its master")
+
+    def _write_failed(self, op: _Open, error: OSError) -> None:
+        log.error("writing %s failed: %s; the episode is dropped unacknowledged", op.writer.path, error)
+        self.counters.bump("write_errors")
+        self._drop(op)
 
     def _drop(self, op: _Open) -> None:
         """Forget an episode without acking it (its spool stays with the master; its partial on disk)."""
@@ -391,26 +435,23 @@ class Ingestor:
 
     # -- committing ---------------------------------------------------------------------------------
     def _commit(self, op: _Open, status: str, reason: str = "") -> None:
+        """The episode is closed: it leaves the open set and its durable steps run (commit.py)."""
         ep = op.episode
         record = build_record(ep, status, reason, ingest_id=self.ingest_id, committed_wall_ns=self._wall_ns())
-        final = final_path(self.shards_dir, ep.station, ep.uid)
-        try:
-            shard = op.writer.finish(record_to_metadata(record), final)
-        except OSError as e:
-            log.error("committing %s failed: %s; the episode stays unacknowledged", op.writer.path, e)
-            self.counters.bump("commit_errors")
-            self._drop(op)
-            return
-        record.bytes, record.sha256 = shard.size_bytes, shard.sha256
-        record.path = str(final.relative_to(self.home))
+        job = CommitJob(op.writer, record, final_path(self.shards_dir, ep.station, ep.uid))
         self._open.pop(ep.uid, None)
         self.counters.add(ep.station, "episodes_open", -1)
-        if not self._insert(record):
-            return
-        self.counters.add(ep.station, f"episodes_{status}")
-        self.counters.add(ep.station, "messages_lost", record.lost)
-        log_commit(record)
-        self._ack(ep.station, ep.uid, status, shard.sha256)
+        self._committing[ep.uid] = ep.station
+        if self._commit_pool is not None:
+            self._commit_pool.submit(job)
+        else:
+            self._on_committed(make_durable(job, self._catalog, self._commit_ctx))
+
+    def _on_committed(self, done: Committed) -> None:
+        self._committing.pop(done.episode_uid, None)
+        if done.sha256:
+            self._closed[done.episode_uid] = (done.station, done.status, done.sha256)
+            self._last_ack_s[done.episode_uid] = done.acked_mono_s
 
     def _insert(self, record: EpisodeRecord) -> bool:
         try:
@@ -423,14 +464,7 @@ class Ingestor:
         return True
 
     def _ack(self, station: str, uid: str, status: str, sha256: str) -> None:
-        ack = delivery_pb2.Ack(
-            station=station,
-            episode_uid=uid,
-            status=STATUS_ENUM[status],
-            shard_sha256=sha256,
-            ack_wall_ns=self._wall_ns(),
-        )
-        self.transport.publish_ack(station, ack.SerializeToString())
+        self.transport.publish_ack(station, ack_bytes(station, uid, status, sha256, self._wall_ns()))
         self._last_ack_s[uid] = self._mono_s()
         self.counters.bump("acks_sent")
 

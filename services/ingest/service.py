@@ -1,11 +1,21 @@
 """The ingest process: a Zenoh client session, its subscribers and queries, and the writer thread.
 
-    Zenoh callbacks ──enqueue──▶ Inbox (bounded in bytes) ──▶ writer thread: Ingestor.handle / tick
-                                                                    │
-                   resend queries (session.get), Acks, IngestStatus ◀┘
+    demo samples ──▶ FIFO channel (queue_max_samples) ──drained in batches──▶ writer thread:
+    replies, liveliness (callbacks), commit outcomes ──▶ Inbox ──────────────▶   Ingestor.handle_samples,
+                                                                               Ingestor.handle, tick
+           resend queries (session.get), IngestStatus ◀── writer thread ──▶ CommitPool: fsync, rename,
+                                                                            catalog row, then the Ack
 
-Only the writer thread touches episodes, shards and the catalog. Use `IngestService` in-process (tests,
-`m2r up`) or `serve` for the command:
+Receiving: the demo-stream subscriber uses a Zenoh FIFO channel, not a Python callback: Zenoh's own
+threads put samples in it without taking the GIL, and the writer thread takes whatever is there with
+`try_recv` (up to BATCH_MAX_SAMPLES / BATCH_MAX_BYTES), hands the batch to the Ingestor, and when the
+channel runs dry waits on the inbox for POLL_MIN_S (POLL_MAX_S once nothing came for IDLE_AFTER_S), so
+one wake-up serves every sample that arrived meanwhile; an inbox item ends the wait at once. A full
+channel blocks Zenoh's delivery thread, which pushes back through the router to the masters' BLOCK
+publishers: nothing is dropped.
+
+Only the writer thread touches open episodes; a commit thread gets an episode's shard writer once the
+writer thread has closed it. Use `IngestService` in-process (tests, `m2r up`) or `serve` for the command:
 
     with IngestService(cfg, home=tmp_path) as ingest:   # returns once subscribed and recovered
         ...
@@ -33,12 +43,17 @@ from services.common.session import DEMO_CONGESTION, SessionError, open_session
 from services.ingest.counters import Counters
 from services.ingest.inbox import Inbox
 from services.ingest.ingestor import Ingestor
-from services.ingest.items import Alive, Live, QueryDone, Reply
+from services.ingest.items import Alive, QueryDone, Reply
 from services.ingest.settings import IngestSettings
 
 log = logging.getLogger("m2r.ingest")
 
 TICK_S = 0.05
+BATCH_MAX_SAMPLES = 2048
+BATCH_MAX_BYTES = 16 << 20
+POLL_MIN_S = 0.002
+POLL_MAX_S = 0.02
+IDLE_AFTER_S = 0.5
 _PROTOBUF = zenoh.Encoding.APPLICATION_PROTOBUF
 
 
@@ -117,7 +132,11 @@ class IngestService:
         self._thread_error: BaseException | None = None
         self._session: zenoh.Session | None = None
         self._declared: list = []
+        self._samples: zenoh.Subscriber | None = None  # the demo streams' FIFO channel
         self._ingestor: Ingestor | None = None
+        self.batches = 0  # drains that brought samples
+        self.batch_max_samples = 0  # the largest of them, samples and bytes
+        self.batch_max_bytes = 0
         self._status_encoding = _PROTOBUF.with_schema(wire.schema_name(ingest_pb2.IngestStatus))
 
     # -- life cycle ---------------------------------------------------------------------------------
@@ -134,6 +153,7 @@ class IngestService:
                 transport,
                 self.counters,
                 ingest_id=self.ingest_id,
+                post_committed=self._inbox.put_control,
             )
             self._thread = threading.Thread(target=self._writer, name="m2r-ingest-writer", daemon=True)
             self._thread.start()
@@ -162,19 +182,17 @@ class IngestService:
             station = str(sample.key_expr)[len(alive_prefix) :]
             inbox.put_control(Alive(station, sample.kind == zenoh.SampleKind.PUT))
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            # Buffering: enqueue only; the Inbox is bounded in bytes and waits when full (see inbox.py),
-            # which pushes back to the masters' BLOCK publishers instead of dropping anything.
-            payload = sample.payload.to_bytes()
-            inbox.put(Live(str(sample.key_expr), str(sample.encoding), payload), len(payload))
-
         liveliness = session.liveliness()
         self._declared.append(liveliness.declare_subscriber(f"{alive_prefix}*", on_alive, history=True))
-        self._declared.append(session.declare_subscriber(self.keys.all_master_streams(), on_sample))
+        samples = session.declare_subscriber(
+            self.keys.all_master_streams(), zenoh.handlers.FifoChannel(self.settings.queue_max_samples)
+        )
+        self._declared.append(samples)
+        self._samples = samples
         self._declared.append(liveliness.declare_token(self.keys.alive("ingest", self.ingest_id)))
 
     def stop(self) -> None:
-        """Stop taking samples, let the writer finish the item in hand, close partials, close the session."""
+        """Stop taking samples, let the writer finish the batch in hand, close partials, close the session."""
         self._stop.set()
         self._inbox.close()
         if self._thread is not None:
@@ -209,31 +227,61 @@ class IngestService:
             self._started.set()
             return
         self._started.set()
-        next_tick = next_status = 0.0
+        next_tick = next_status = last_sample_s = 0.0
         try:
             while not self._stop.is_set():
-                item = self._inbox.get(TICK_S)
-                if item is not None:
-                    try:
-                        ingestor.handle(item)
-                    except Exception:  # a bug must cost one sample, not the service; it is logged loudly
-                        log.exception(
-                            "internal error handling %s; the sample is dropped", type(item).__name__
-                        )
-                        self.counters.bump("internal_errors")
+                for item in self._inbox.drain():
+                    self._guarded(type(item).__name__, ingestor.handle, item)
+                batch, full = self._drain_samples()
+                if batch:
+                    self._guarded(f"a batch of {len(batch)} samples", ingestor.handle_samples, batch)
                 now = time.monotonic()
                 if now >= next_tick:
                     next_tick = now + TICK_S
-                    try:
-                        ingestor.tick()
-                    except Exception:
-                        log.exception("internal error in the ingest's timing rules")
-                        self.counters.bump("internal_errors")
+                    self._guarded("the timing rules", ingestor.tick)
                 if now >= next_status:
                     next_status = now + self.settings.status_period_s
                     self._publish_status()
+                if batch:
+                    last_sample_s = now
+                if not full:  # let samples gather: one wake-up per POLL_MIN_S at most under traffic
+                    self._inbox.wait(POLL_MIN_S if now - last_sample_s < IDLE_AFTER_S else POLL_MAX_S)
         finally:
             ingestor.shutdown()
+
+    def _drain_samples(self) -> tuple[list[tuple[str, str, bytes]], bool]:
+        """What the demo channel holds (up to the batch limits), and whether a limit cut it short."""
+        subscriber = self._samples
+        if subscriber is None:
+            return [], False
+        recv = subscriber.try_recv
+        batch: list[tuple[str, str, bytes]] = []
+        nbytes = 0
+        while len(batch) < BATCH_MAX_SAMPLES and nbytes < BATCH_MAX_BYTES:
+            sample = recv()
+            if sample is None:
+                break
+            payload = sample.payload.to_bytes()
+            nbytes += len(payload)
+            batch.append((str(sample.key_expr), str(sample.encoding), payload))
+        else:
+            self._note_batch(batch, nbytes)
+            return batch, True
+        if batch:
+            self._note_batch(batch, nbytes)
+        return batch, False
+
+    def _note_batch(self, batch: list, nbytes: int) -> None:
+        self.batches += 1
+        self.batch_max_samples = max(self.batch_max_samples, len(batch))
+        self.batch_max_bytes = max(self.batch_max_bytes, nbytes)
+
+    def _guarded(self, what: str, fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception:  # a bug must cost what was in hand, not the service; it is logged loudly
+            log.exception("internal error handling %s", what)
+            self.counters.bump("internal_errors")
 
     def _publish_status(self) -> None:
         try:

@@ -37,7 +37,12 @@ class IngestSettings:
     chunk_bytes: int = field(default=1 * MIB, metadata=limits(min=1024, max=256 * MIB))
     # Period of the IngestStatus put on m2r/<fleet>/ingest/status, s.
     status_period_s: float = field(default=1.0, metadata=limits(min=0.05, max=3600.0))
-    # Bytes the subscriber may hold for the writer thread before Zenoh's delivery thread waits.
+    # Live samples the subscriber's channel holds for the writer thread before Zenoh's delivery thread
+    # waits (pushing back to the masters): at most this many × max_payload_bytes of memory, ~12 MB at the
+    # default stations' mix (0.7 kB a sample). A channel that is seldom full also spares Zenoh's delivery
+    # thread a wake-up per sample taken out of it.
+    queue_max_samples: int = field(default=16384, metadata=limits(min=64, max=1 << 20))
+    # Bytes of resend replies held for the writer thread before Zenoh's delivery thread waits.
     queue_max_bytes: int = field(default=256 * MIB, metadata=limits(min=1 * MIB, max=1 << 36))
 
     def __post_init__(self) -> None:

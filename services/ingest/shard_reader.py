@@ -18,7 +18,7 @@ from mcap.records import Chunk, DataEnd, Footer, Message, Metadata
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
 from services.common import wire
-from services.ingest.shard_writer import CHANNEL_IDS, EYE_TOPICS, METADATA_NAME, STREAM_OF_CHANNEL
+from services.ingest.mcap_records import CHANNEL_IDS, EYE_TOPICS, METADATA_NAME, STREAM_OF_CHANNEL
 
 # What a torn or damaged file can raise while its records are parsed. A damaged length field makes mcap
 # try to read or allocate that many bytes: MemoryError and OverflowError here mean a corrupt length

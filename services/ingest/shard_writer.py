@@ -1,64 +1,132 @@
-"""One MCAP shard per episode: a channel per stream holding the received bytes, plus Foxglove images.
+"""One MCAP shard per episode, as a file: opened, chunks appended in order, finished durable, hashed.
 
-Layout of a shard (channel ids are fixed, so a torn file's chunks can be read without its channels):
+What goes into the file — the channel layout, the records, the chunks and their codecs — is
+mcap_records.py; this module decides when and where those bytes are written.
 
-    1 /joints  2 /wrench  3 /gaze  4 /stereo  5 /events     m2r.v1 messages, the payload bytes as received
-    6 /stereo/left  7 /stereo/right                          foxglove.CompressedImage, the same JPEG bytes
-    metadata "m2r.episode"                                   counters and labels, written at commit
+Threads: the caller only frames records; closed batches go to the shard I/O threads (see IO_THREADS),
+which compress, checksum, hash and append them, so that work (C code that releases the GIL) runs beside
+the thread adding messages. Each chunk is one unbuffered write, and its disk write is started at once
+(`sync_file_range`), so the device works while the episode is recorded and the fsync at commit waits
+for the tail only.
 
-Every message's log_time and publish_time is its capture_wall_ns and its MCAP sequence is its seq
-(mod 2^32), so a shard plays back in capture order whatever order messages arrived in.
-
-Compression: zstd for data chunks, none for JPEG chunks. mcap 1.6.0's `Writer` applies the one codec it
-was constructed with to every chunk (`Writer.__finalize_chunk` reads `self.__compression`) and has no
-per-chunk or per-channel option. So messages are batched here by kind, image messages (/stereo and the
-two foxglove channels) apart from the rest; when a batch reaches `chunk_bytes` the Writer's codec is set
-for that kind, the batch is added and closed as one chunk with the public `Writer.flush()`. The Writer's
-own size trigger is disabled, so every chunk holds one kind. The codec switch sets the Writer's
-name-mangled private attribute: mcap is pinned at 1.6.0 and tests/ingest/test_shard_writer.py checks
-every chunk's codec, so an upgrade that breaks this fails a test; if the attribute is ever gone, every
-chunk is zstd and a warning says so. A crash loses at most the two batches in progress (never acked).
-
-Crash safety: the file is written as `<uid>.mcap.partial`; `finish` writes the metadata and summary,
-fsyncs, renames to `<uid>.mcap` and fsyncs the directory. The sha256 is computed from the bytes as they
-are written (one pass; `m2r shards verify` re-reads the file to check it).
+Crash safety: the file is written as `<uid>.mcap.partial`; a killed process leaves every chunk already
+handed to the OS; `finish` writes the metadata and summary, fsyncs, renames to `<uid>.mcap` and fsyncs
+the directory. A crash loses at most the batches in progress and the chunks with the I/O threads (never
+acked). The sha256 is computed from the bytes as they are written (one pass; `m2r shards verify`
+re-reads the file to check it).
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import ctypes
 import hashlib
 import logging
 import os
+import queue
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from google.protobuf.message import Message
-from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
-from mcap_protobuf.schema import build_file_descriptor_set
+from mcap.opcode import Opcode
+from mcap.records import ChunkIndex, Statistics
 
-from foxglove.CompressedImage_pb2 import CompressedImage
-from services.common import wire
-from services.common.keys import STREAMS
+from services.ingest.mcap_records import (
+    CHANNEL_IDS,
+    EYE_TOPICS,
+    MESSAGE_FIXED,
+    MESSAGE_HEADER,
+    NO_TIME,
+    STREAM_CHANNEL,
+    Batch,
+    ChunkJob,
+    closing_records,
+    foxglove_image_parts,
+    opening_records,
+)
 
 log = logging.getLogger("m2r.ingest")
 
 PARTIAL_SUFFIX = ".mcap.partial"
 FINAL_SUFFIX = ".mcap"
-METADATA_NAME = "m2r.episode"
 
-STREAM_TOPICS: dict[str, str] = {s: f"/{s}" for s in STREAMS}
-EYE_TOPICS: dict[str, str] = {"left": "/stereo/left", "right": "/stereo/right"}
-# Registration order fixes the ids: streams 1..5 in STREAMS order, then the two eyes.
-CHANNEL_IDS: dict[str, int] = {
-    **{topic: i for i, topic in enumerate(STREAM_TOPICS.values(), start=1)},
-    **{topic: len(STREAMS) + i for i, topic in enumerate(EYE_TOPICS.values(), start=1)},
-}
-STREAM_OF_CHANNEL: dict[int, str] = {CHANNEL_IDS[t]: s for s, t in STREAM_TOPICS.items()}
-IMAGE_CHANNELS: frozenset[int] = frozenset(
-    {CHANNEL_IDS["/stereo"], *(CHANNEL_IDS[t] for t in EYE_TOPICS.values())}
-)
-_COMPRESSION_ATTR = "_Writer__compression"  # mcap 1.6.0's private field read at each chunk's end
+
+def _writeback_starter():
+    """`sync_file_range(fd, offset, n, SYNC_FILE_RANGE_WRITE)` where libc has it (Linux), else None.
+
+    It starts the disk write of a range already handed to the OS without waiting for it, so a shard's
+    chunks go to the device while the episode is still being recorded and the fsync at commit waits
+    only for the tail (Python's os module does not expose the call).
+    """
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).sync_file_range
+    except (AttributeError, OSError):
+        return None
+    fn.argtypes = (ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint)
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_SYNC_FILE_RANGE_WRITE = 2
+_sync_file_range = _writeback_starter()
+
+# Closed batches become chunks on IO_THREADS background threads shared by every ShardWriter of the
+# process, in two stages: encoding (join, CRC32, zstd, the index records) runs for any chunks in parallel;
+# appending (write, SHA-256, position and ChunkIndex) runs for one file's chunks one at a time in the order
+# they were closed, on whichever thread finished the next one. zlib.crc32, hashlib, zstandard and file
+# writes release the GIL, so that work runs beside the thread that adds messages. At most
+# IO_CHUNKS_IN_FLIGHT chunks wait for the threads; the next batch to be closed waits for room.
+IO_THREADS = 2
+IO_CHUNKS_IN_FLIGHT = 16
+_io_slots = threading.BoundedSemaphore(IO_CHUNKS_IN_FLIGHT)
+
+
+class _IOPool:
+    def __init__(self, threads: int) -> None:
+        self._tasks: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self.native_ids: list[int] = []
+        started = threading.Barrier(threads + 1)
+        for i in range(threads):
+            threading.Thread(target=self._run, args=(started,), name=f"m2r-shard-io-{i}", daemon=True).start()
+        started.wait()
+
+    def submit(self, task: Callable[[], None]) -> None:
+        self._tasks.put(task)
+
+    def _run(self, started: threading.Barrier) -> None:
+        self.native_ids.append(threading.get_native_id())
+        started.wait()
+        while True:
+            self._tasks.get()()  # tasks catch their own errors (ShardWriter._prepare)
+
+
+_io_lock = threading.Lock()
+_io: _IOPool | None = None
+
+
+def _io_pool() -> _IOPool:
+    global _io
+    with _io_lock:
+        if _io is None:
+            _io = _IOPool(IO_THREADS)
+        return _io
+
+
+def _reset_io_after_fork() -> None:
+    """A forked child has none of its parent's threads: it starts its own pool when it writes."""
+    global _io, _io_slots, _io_lock
+    _io, _io_slots, _io_lock = None, threading.BoundedSemaphore(IO_CHUNKS_IN_FLIGHT), threading.Lock()
+
+
+os.register_at_fork(after_in_child=_reset_io_after_fork)
+
+
+def io_thread_native_ids() -> list[int]:
+    """Native ids of the chunk I/O threads (started if they were not): for per-thread CPU accounting."""
+    return list(_io_pool().native_ids)
 
 
 def partial_path(shards_dir: Path, station: str, episode_uid: str) -> Path:
@@ -77,24 +145,6 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-class _HashingFile:
-    """The file object mcap writes to: passes bytes through and hashes them on the way."""
-
-    def __init__(self, f) -> None:
-        self._f = f
-        self.sha256 = hashlib.sha256()
-
-    def write(self, data: bytes) -> int:
-        self.sha256.update(data)
-        return self._f.write(data)
-
-    def tell(self) -> int:
-        return self._f.tell()
-
-    def flush(self) -> None:
-        self._f.flush()
-
-
 @dataclass(frozen=True)
 class CommittedShard:
     path: Path
@@ -103,112 +153,216 @@ class CommittedShard:
 
 
 class ShardWriter:
-    """Writes one episode's shard; not thread-safe (the ingest's writer thread owns it)."""
+    """Writes one episode's shard; not thread-safe (one thread at a time owns it)."""
 
     def __init__(self, path: Path, *, chunk_bytes: int) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self._chunk_bytes = chunk_bytes
-        self._file = open(path, "wb")  # noqa: SIM115 - closed in finish()/close()
-        self._out = _HashingFile(self._file)
-        self._mcap = Writer(
-            self._out,
-            chunk_size=1 << 62,  # chunks are closed here, one kind at a time (see the module docstring)
-            compression=CompressionType.ZSTD,
-            enable_crcs=True,
-            enable_data_crcs=True,
-        )
-        self._per_chunk_codec = hasattr(self._mcap, _COMPRESSION_ATTR)
-        if not self._per_chunk_codec:
-            log.warning("this mcap Writer has no per-chunk codec switch: JPEG chunks will be zstd too")
-        self._mcap.start(profile="", library=f"m2r-ingest {LIBRARY_IDENTIFIER}")
-        # Messages waiting for their chunk, by codec: (channel, log_time, data, sequence).
-        self._pending: dict[CompressionType, list[tuple[int, int, bytes, int]]] = {
-            CompressionType.ZSTD: [],
-            CompressionType.NONE: [],
-        }
-        self._pending_bytes = dict.fromkeys(self._pending, 0)
+        self._file = open(path, "wb", buffering=0)  # noqa: SIM115 - closed in finish()/close()
+        self._sha256 = hashlib.sha256()
+        self._pos = 0
+        self._data = Batch()  # data messages: zstd chunks
+        self._images = Batch()  # JPEG-carrying messages: uncompressed chunks
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._channel_counts: dict[int, int] = {}
+        self._message_count = 0
+        self._start_time = NO_TIME
+        self._end_time = 0
         self._closed = False
-        self._register_channels()
-
-    def _register_channels(self) -> None:
-        schema_ids: dict[str, int] = {}
-
-        def schema_id(message_type: type[Message]) -> int:
-            name = wire.schema_name(message_type)
-            if name not in schema_ids:
-                schema_ids[name] = self._mcap.register_schema(
-                    name=name,
-                    encoding=SchemaEncoding.Protobuf,
-                    data=build_file_descriptor_set(message_type).SerializeToString(),
-                )
-            return schema_ids[name]
-
-        for stream, topic in STREAM_TOPICS.items():
-            cid = self._mcap.register_channel(
-                topic, MessageEncoding.Protobuf, schema_id(wire.STREAM_MESSAGES[stream]), {"stream": stream}
-            )
-            self._check_channel_id(topic, cid)
-        for eye, topic in EYE_TOPICS.items():
-            cid = self._mcap.register_channel(
-                topic, MessageEncoding.Protobuf, schema_id(CompressedImage), {"eye": eye, "source": "/stereo"}
-            )
-            self._check_channel_id(topic, cid)
-
-    @staticmethod
-    def _check_channel_id(topic: str, cid: int) -> None:
-        if cid != CHANNEL_IDS[topic]:  # registration order is the channel-id contract of CHANNEL_IDS
-            raise RuntimeError(f"mcap gave channel {topic} id {cid}, expected {CHANNEL_IDS[topic]}")
+        # Chunks handed to the I/O threads: numbered as closed, written in that order (see _prepare).
+        self._jobs_cond = threading.Condition()
+        self._jobs_submitted = self._jobs_written = self._jobs_pending = 0
+        self._jobs_todo: collections.deque[ChunkJob] = collections.deque()  # closed, not started yet
+        self._jobs_ready: dict[int, ChunkJob] = {}  # encoded, waiting for their turn to be written
+        self._jobs_writing = False  # an I/O thread is writing this file's chunks in order
+        self._error: BaseException | None = None  # of a chunk job; raised by the next call that waits
+        # Kept for the summary at finish; the file opens with magic, Header, and these records.
+        self._schemas, self._channels, opening = opening_records()
+        self._write(opening)
 
     @property
     def size_bytes(self) -> int:
-        return self._out.tell()
+        """Bytes written so far (chunks still with the I/O thread not included)."""
+        return self._pos
 
     # -- writing ------------------------------------------------------------------------------------
     def write(self, stream: str, payload: bytes, message: Message, seq: int, capture_wall_ns: int) -> None:
-        """Append one message: `payload` exactly as received; `message` is its decoded form."""
-        channel = CHANNEL_IDS[STREAM_TOPICS[stream]]
+        """Append one message: `payload` exactly as received; `message` is its decoded form (used for
+        stereo frames only, whose JPEGs also go to the Foxglove image channels)."""
         sequence = seq & 0xFFFFFFFF
         if stream != "stereo":
-            self._add(CompressionType.ZSTD, channel, capture_wall_ns, payload, sequence)
+            self.add(STREAM_CHANNEL[stream], sequence, capture_wall_ns, payload)
             return
-        self._add(CompressionType.NONE, channel, capture_wall_ns, payload, sequence)
+        self._add(self._images, CHANNEL_IDS["/stereo"], sequence, capture_wall_ns, payload)
         for eye, topic in EYE_TOPICS.items():
             camera = getattr(message, eye)
-            if not camera.jpeg:
-                continue
-            image = CompressedImage(data=camera.jpeg, format="jpeg", frame_id=camera.frame_id)
-            image.timestamp.FromNanoseconds(capture_wall_ns)
-            self._add(
-                CompressionType.NONE, CHANNEL_IDS[topic], capture_wall_ns, image.SerializeToString(), sequence
-            )
+            jpeg = camera.jpeg
+            if jpeg:
+                image = foxglove_image_parts(jpeg, camera.frame_id, capture_wall_ns)
+                self._add(self._images, CHANNEL_IDS[topic], sequence, capture_wall_ns, *image)
 
-    def _add(self, codec: CompressionType, channel: int, log_time: int, data: bytes, sequence: int) -> None:
-        self._pending[codec].append((channel, log_time, data, sequence))
-        self._pending_bytes[codec] += len(data)
-        if self._pending_bytes[codec] >= self._chunk_bytes:
-            self._write_chunk(codec)
+    def add(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
+        """Append a message of a data (non-image) channel: the hot path, one per received sample."""
+        batch = self._data
+        n = len(data)
+        batch.parts.append(MESSAGE_HEADER.pack(Opcode.MESSAGE, MESSAGE_FIXED + n, channel, sequence,
+                                                log_time, log_time))  # fmt: skip
+        batch.parts.append(data)
+        entries = batch.index[channel]
+        entries.append(log_time)
+        entries.append(batch.size)
+        batch.size += MESSAGE_HEADER.size + n
+        batch.count += 1
+        if log_time < batch.start:
+            batch.start = log_time
+        if log_time > batch.end:
+            batch.end = log_time
+        if batch.size >= self._chunk_bytes:
+            self._write_chunk(batch)
 
-    def _write_chunk(self, codec: CompressionType) -> None:
-        batch = self._pending[codec]
-        if not batch:
+    def _add(self, batch: Batch, channel: int, sequence: int, log_time: int, *data: bytes) -> None:
+        """Append a message whose data is the concatenation of `data` (kept as parts: no copy)."""
+        n = sum(len(d) for d in data)
+        head = MESSAGE_HEADER.pack(Opcode.MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
+        batch.parts.append(head)
+        batch.parts += data
+        batch.index[channel] += (log_time, batch.size)
+        batch.size += MESSAGE_HEADER.size + n
+        batch.count += 1
+        batch.start = min(batch.start, log_time)
+        batch.end = max(batch.end, log_time)
+        if batch.size >= self._chunk_bytes:
+            self._write_chunk(batch)
+
+    def _write_chunk(self, batch: Batch) -> None:
+        """Hand the batch to the I/O threads as the next chunk; start a new batch."""
+        if not batch.count:
             return
-        if self._per_chunk_codec:
-            setattr(self._mcap, _COMPRESSION_ATTR, codec)
-        for channel, log_time, data, sequence in batch:
-            self._mcap.add_message(channel, log_time, data, log_time, sequence)
-        self._mcap.flush()  # closes the chunk: every message in it is of this codec's kind
-        batch.clear()
-        self._pending_bytes[codec] = 0
+        self._raise_error()
+        job = ChunkJob(self._jobs_submitted, batch is self._data, batch)
+        self._jobs_submitted += 1
+        batch.reset()
+        _io_slots.acquire()
+        with self._jobs_cond:
+            self._jobs_pending += 1
+            self._jobs_todo.append(job)
+        _io_pool().submit(self._take_one)
+
+    def _take_one(self) -> None:
+        """An I/O thread's task: the oldest chunk of this file nobody has started (none: `_write_chunks`
+        took them all)."""
+        with self._jobs_cond:
+            job = self._jobs_todo.popleft() if self._jobs_todo else None
+        if job is not None:
+            self._prepare(job)
+
+    def _prepare(self, job: ChunkJob) -> None:
+        """On any I/O thread: encode the chunk (stage 1, chunks in parallel), then write in order."""
+        try:
+            if self._error is None:
+                job.encode()
+        except BaseException as e:  # raised to the owner by _wait / the next chunk
+            self._error = e
+        with self._jobs_cond:
+            self._jobs_ready[job.number] = job
+            if self._jobs_writing:
+                return  # the thread writing this file takes it in its turn
+            self._jobs_writing = True
+        while True:  # stage 2: this thread writes every encoded chunk that is next in file order
+            with self._jobs_cond:
+                job = self._jobs_ready.pop(self._jobs_written, None)
+                if job is None:
+                    self._jobs_writing = False
+                    return
+                self._jobs_written += 1
+            try:
+                if self._error is None:
+                    self._append_chunk(job)
+            except BaseException as e:
+                self._error = e
+            finally:
+                _io_slots.release()
+                with self._jobs_cond:
+                    self._jobs_pending -= 1
+                    self._jobs_cond.notify_all()
+
+    def _append_chunk(self, job: ChunkJob) -> None:
+        """Stage 2, in file order: the chunk and its message indexes at the end of the file, indexed."""
+        chunk_start = self._pos
+        index_start = pos = chunk_start + len(job.head) + len(job.data)
+        offsets: dict[int, int] = {}
+        for channel, record in job.indexes:
+            offsets[channel] = pos
+            pos += len(record)
+        self._write(job.head, job.data, *(record for _, record in job.indexes))
+        if _sync_file_range is not None:  # a hint: an error here changes nothing, the fsync at commit counts
+            _sync_file_range(self._file.fileno(), chunk_start, pos - chunk_start, _SYNC_FILE_RANGE_WRITE)
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=job.start,
+                message_end_time=job.end,
+                chunk_start_offset=chunk_start,
+                chunk_length=len(job.head) + len(job.data),
+                message_index_offsets=offsets,
+                message_index_length=pos - index_start,
+                compression=job.compression,
+                compressed_size=len(job.data),
+                uncompressed_size=job.size,
+            )
+        )
+        for channel, n in job.counts:
+            self._channel_counts[channel] = self._channel_counts.get(channel, 0) + n
+        self._message_count += job.count
+        self._start_time = min(self._start_time, job.start)
+        self._end_time = max(self._end_time, job.end)
+
+    def _wait(self) -> None:
+        """Wait until the I/O threads have written every chunk of this file; raise their error if any."""
+        with self._jobs_cond:
+            while self._jobs_pending:
+                self._jobs_cond.wait()
+        self._raise_error()
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            raise self._error
 
     def _write_chunks(self) -> None:
-        for codec in self._pending:
-            self._write_chunk(codec)
+        """Every batch in progress becomes a chunk; returns once all are written.
+
+        Chunks of this file no I/O thread has started yet, and the batches in progress, are encoded and
+        appended here, on the calling thread (a commit's), rather than queued behind other files' chunks;
+        those already started are waited for.
+        """
+        while True:  # chunks still queued for the I/O threads: done here, not behind other files' work
+            with self._jobs_cond:
+                job = self._jobs_todo.popleft() if self._jobs_todo else None
+            if job is None:
+                break
+            self._prepare(job)
+        self._wait()
+        for batch in (self._data, self._images):
+            if batch.count:
+                job = ChunkJob(self._jobs_submitted, batch is self._data, batch)
+                batch.reset()
+                self._jobs_submitted += 1
+                self._jobs_written += 1
+                job.encode()
+                self._append_chunk(job)
+
+    def _write(self, *buffers: bytes) -> None:
+        """Append `buffers` to the file, hashing them on the way."""
+        for data in buffers:
+            view = memoryview(data)
+            while view:
+                view = view[self._file.write(view) :]
+            self._sha256.update(data)
+            self._pos += len(data)
 
     def sync(self) -> None:
         """Close the chunks in progress and make everything written so far durable."""
         self._write_chunks()
-        self._file.flush()
         os.fsync(self._file.fileno())
 
     def move(self, new_path: Path) -> None:
@@ -218,19 +372,36 @@ class ShardWriter:
         self.path = new_path
 
     # -- ending -------------------------------------------------------------------------------------
+    def _finish_file(self, metadata: dict[str, str]) -> None:
+        """Every chunk, then the records that end the file (mcap_records.closing_records)."""
+        self._write_chunks()
+        statistics = Statistics(
+            attachment_count=0,
+            channel_count=len(self._channels),
+            channel_message_counts=dict(sorted(self._channel_counts.items())),
+            chunk_count=len(self._chunk_indexes),
+            message_count=self._message_count,
+            metadata_count=1,
+            message_start_time=self._start_time if self._message_count else 0,
+            message_end_time=self._end_time if self._message_count else 0,
+            schema_count=len(self._schemas),
+        )
+        self._write(
+            *closing_records(
+                self._pos, metadata, self._schemas, self._channels, self._chunk_indexes, statistics
+            )
+        )
+
     def finish(self, metadata: dict[str, str], final: Path) -> CommittedShard:
         """Metadata, summary, fsync, rename to `final`, fsync the directory; the shard is then durable."""
-        self._write_chunks()
-        self._mcap.add_metadata(METADATA_NAME, metadata)
-        self._mcap.finish()
-        self._file.flush()
+        self._finish_file(metadata)
         os.fsync(self._file.fileno())
         self._file.close()
         self._closed = True
         os.replace(self.path, final)
         fsync_dir(final.parent)
         self.path = final
-        return CommittedShard(final, self._out.sha256.hexdigest(), final.stat().st_size)
+        return CommittedShard(final, self._sha256.hexdigest(), final.stat().st_size)
 
     def close(self) -> None:
         """Stop without finishing: complete chunks are made durable, the file stays `.partial`."""
@@ -246,5 +417,7 @@ class ShardWriter:
         """Close and delete the file (an episode that turned out to be committed already)."""
         if not self._closed:
             self._closed = True
+            with contextlib.suppress(OSError):  # the file is deleted anyway
+                self._wait()
             self._file.close()
         self.path.unlink(missing_ok=True)

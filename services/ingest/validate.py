@@ -3,12 +3,20 @@
     key → station, stream     unknown_stream, unknown_station
     payload size              oversized
     Zenoh encoding schema     wrong_schema
-    protobuf decoding         undecodable
+    protobuf decoding         undecodable (data streams: the header and the top-level framing, see below)
     header vs key             header_mismatch
     capture wall clock        future_timestamp
 
 `seq_backwards` needs the episode's state and is raised by services/ingest/episode.py. Nothing here
 touches Zenoh, the disk or a clock: `now_wall_ns` is an argument, so every rule is unit-testable.
+
+Decoding: the ingest stores the received bytes and needs, of a data stream's message (joints, wrench,
+gaze: 98 % of the traffic), only its Header. Those are parsed as an `Envelope` (`header = 1` and nothing
+else): protobuf parses the header and skips every other top-level field, which still checks their framing
+(a truncated or garbled top-level field is `undecodable`), but not the contents of nested messages the
+ingest never reads. Stereo frames (their JPEGs feed the Foxglove channels) and events (start, subtask,
+end) are decoded fully. The service's hot path (Ingestor.handle_samples) applies the same rules with
+per-key caches and falls back to `validate_live` for anything it does not accept outright.
 """
 
 from __future__ import annotations
@@ -16,8 +24,10 @@ from __future__ import annotations
 from collections.abc import Collection
 from dataclasses import dataclass
 
-from google.protobuf.message import Message
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError, Message
 
+from m2r.v1 import header_pb2
 from services.common import wire
 from services.common.errors import WireError
 from services.common.keys import ROOT, STREAMS, KeySpaceError, check_name
@@ -35,6 +45,34 @@ REASONS: tuple[str, ...] = (
 )
 
 PROTOBUF_MIME = "application/protobuf"
+# Streams whose messages the ingest reads only the header of (see the module docstring).
+HEADER_ONLY_STREAMS: frozenset[str] = frozenset({"joints", "wrench", "gaze"})
+
+
+def _envelope_class() -> type[Message]:
+    """`message Envelope { m2r.v1.Header header = 1; }`, built in a private descriptor pool."""
+    pool = descriptor_pool.DescriptorPool()
+    header_file = descriptor_pb2.FileDescriptorProto()
+    header_pb2.DESCRIPTOR.CopyToProto(header_file)
+    pool.Add(header_file)
+    envelope = descriptor_pb2.FileDescriptorProto(
+        name="m2r/ingest/envelope.proto",
+        package="m2r.ingest",
+        syntax="proto3",
+        dependency=[header_file.name],
+    )
+    envelope.message_type.add(name="Envelope").field.add(
+        name="header",
+        number=1,
+        type=descriptor_pb2.FieldDescriptorProto.TYPE_MESSAGE,
+        label=descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL,
+        type_name=".m2r.v1.Header",
+    )
+    pool.Add(envelope)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("m2r.ingest.Envelope"))
+
+
+Envelope = _envelope_class()
 
 
 @dataclass(frozen=True)
@@ -48,7 +86,10 @@ class Limits:
 
 @dataclass(frozen=True)
 class Accepted:
-    """A sample that passed every stateless check: its identity, stamps, decoded message and raw bytes."""
+    """A sample that passed every stateless check: its identity, stamps, decoded message and raw bytes.
+
+    `message` is what decode_for_ingest returns: the stream's message, or for HEADER_ONLY_STREAMS an
+    Envelope holding just its header."""
 
     station: str
     stream: str
@@ -103,7 +144,21 @@ def check_encoding(stream: str, encoding: str, *, require_schema: bool = True) -
 
 
 def decode_payload(stream: str, payload: bytes) -> Message:
+    """The whole message of `stream` (undecodable if it does not parse)."""
     return wire.decode(wire.STREAM_MESSAGES[stream], payload)
+
+
+def decode_for_ingest(stream: str, payload: bytes) -> Message:
+    """As much of the message as the ingest reads: an Envelope for HEADER_ONLY_STREAMS, else all of it."""
+    if stream not in HEADER_ONLY_STREAMS:
+        return decode_payload(stream, payload)
+    try:
+        return Envelope.FromString(payload)
+    except DecodeError as e:
+        raise WireError(
+            f"undecodable {wire.schema_name(wire.STREAM_MESSAGES[stream])} payload ({len(payload)} B): {e}",
+            "undecodable",
+        ) from None
 
 
 def check_header(message: Message, station: str, stream: str, episode_uid: str | None = None) -> None:
@@ -172,7 +227,7 @@ def validate_live(
     station, stream = parse_stream_key(key, fleet, limits.stations)
     check_size(stream, payload, limits.max_payload_bytes)
     check_encoding(stream, encoding, require_schema=True)
-    message = decode_payload(stream, payload)
+    message = decode_for_ingest(stream, payload)
     check_header(message, station, stream)
     check_capture_time(message, now_wall_ns, limits.future_tolerance_ns)
     return _accepted(station, stream, message, payload)
@@ -190,7 +245,7 @@ def validate_reply(
     """The same checks for a reply to a resend query, whose station, stream and episode we asked for."""
     check_size(stream, payload, limits.max_payload_bytes)
     check_encoding(stream, encoding, require_schema=False)
-    message = decode_payload(stream, payload)
+    message = decode_for_ingest(stream, payload)
     check_header(message, station, stream, episode_uid)
     check_capture_time(message, now_wall_ns, limits.future_tolerance_ns)
     return _accepted(station, stream, message, payload)
@@ -198,6 +253,6 @@ def validate_reply(
 
 def validate_stored(station: str, stream: str, episode_uid: str, payload: bytes) -> Accepted:
     """Checks for a message read back from our own partial shard (no size or clock rule: it was accepted)."""
-    message = decode_payload(stream, payload)
+    message = decode_for_ingest(stream, payload)
     check_header(message, station, stream, episode_uid)
     return _accepted(station, stream, message, payload)

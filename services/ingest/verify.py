@@ -1,9 +1,10 @@
 """Checking shards against the catalog: what `m2r shards verify` runs (and the end-to-end tests).
 
 Each catalogued shard is re-read from its first byte: size and sha256 against the catalog, every chunk's
-CRC and the data section's CRC, a footer, per-stream message counts against the catalog and against the
-file's own summary statistics, no seq stored twice, one Foxglove image per eye per stereo frame, and the
-metadata record naming the same episode. A finished shard on disk with no catalog row is a problem too.
+CRC and the data section's CRC (when the writer computed one), a footer, per-stream message counts
+against the catalog and against the file's own summary statistics, no seq stored twice, one Foxglove
+image per eye per stereo frame, and the metadata record naming the same episode. A finished shard on
+disk with no catalog row is a problem too.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from mcap.reader import make_reader
 from services.common.keys import STREAMS
 from services.ingest.catalog import Catalog, EpisodeRecord
 from services.ingest.commit import file_sha256
+from services.ingest.mcap_records import CHANNEL_IDS, STREAM_TOPICS
 from services.ingest.shard_reader import READ_ERRORS, salvage_chunks
-from services.ingest.shard_writer import CHANNEL_IDS, FINAL_SUFFIX, PARTIAL_SUFFIX, STREAM_TOPICS
+from services.ingest.shard_writer import FINAL_SUFFIX, PARTIAL_SUFFIX
 
 
 @dataclass

@@ -21,8 +21,9 @@ from services.ingest.catalog import (
     record_from_metadata,
     record_to_metadata,
 )
+from services.ingest.mcap_records import CHANNEL_IDS, IMAGE_CHANNELS
 from services.ingest.shard_reader import read_shard
-from services.ingest.shard_writer import CHANNEL_IDS, IMAGE_CHANNELS, ShardWriter
+from services.ingest.shard_writer import ShardWriter
 from services.ingest.validate import validate_stored
 from tests.ingest.fake_master import FakeEpisode, build_episode
 

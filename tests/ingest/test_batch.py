@@ -1,0 +1,283 @@
+"""Live samples in batches: the hot path stores what the reference path would, and nothing else.
+
+Ingestor.handle_samples checks the common case inline and hands every other sample to `_on_live`, the
+rule-by-rule reference. These tests feed batches mixing good samples with every kind of bad one, and
+random orders with duplicates, gaps and repeats, and compare with the reference path sample by sample.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from pathlib import Path
+
+import pytest
+
+from m2r.v1 import delivery_pb2, header_pb2, joints_pb2, stereo_pb2, wrench_pb2
+from services.common import wire
+from services.common.errors import WireError
+from services.ingest.catalog import Catalog
+from services.ingest.counters import Counters
+from services.ingest.inbox import Inbox
+from services.ingest.ingestor import Ingestor
+from services.ingest.items import QueryDone, Reply
+from services.ingest.service import BATCH_MAX_SAMPLES
+from services.ingest.settings import IngestSettings
+from services.ingest.shard_reader import read_shard, salvage_chunks
+from services.ingest.validate import Limits, validate_live
+from tests.conftest import wait_until
+from tests.ingest.conftest import FLEET, running_ingest, wait_committed
+from tests.ingest.fake_master import FakeEpisode, FakeMaster, build_episode, stream_message
+from tests.ingest.test_ingestor import FakeNetwork, _end_payload
+
+SMALL = {"joints": 6, "wrench": 12, "gaze": 6, "stereo": 2}
+
+
+def enc(stream: str) -> str:
+    return f"application/protobuf;{wire.schema_name(wire.STREAM_MESSAGES[stream])}"
+
+
+def key(station: str, stream: str) -> str:
+    return f"m2r/{FLEET}/master/{station}/{stream}"
+
+
+def samples_of(episode: FakeEpisode, order=None) -> list[tuple[str, str, bytes]]:
+    return [(key(episode.station, s), enc(s), p) for s, _, p in (order or episode.order)]
+
+
+def make(home: Path, **settings) -> tuple[Ingestor, FakeNetwork]:
+    net = FakeNetwork()
+    ingestor = Ingestor(
+        IngestSettings(**{"chunk_bytes": 4096, "max_payload_bytes": 64 * 1024, **settings}),
+        FLEET, home, net, Counters(), ingest_id="test",
+    )  # fmt: skip
+    ingestor.start()
+    return ingestor, net
+
+
+def header(station="st-1", stream="joints", seq=0, uid="ab" * 16, wall_ns=None) -> header_pb2.Header:
+    return header_pb2.Header(
+        station=station, episode_uid=uid, stream=wire.STREAM_ENUM[stream], seq=seq, capture_mono_ns=1,
+        capture_wall_ns=time.time_ns() if wall_ns is None else wall_ns,
+    )  # fmt: skip
+
+
+def test_bad_samples_in_a_batch_are_counted_by_reason_and_the_rest_is_stored(tmp_path: Path) -> None:
+    ingestor, net = make(tmp_path, stations=["st-1", "st-2"])
+    episode = build_episode("st-1", SMALL)
+    episode.captured = len(episode.order)
+    uid = episode.uid
+    good = samples_of(episode)
+    late_joints = next(i for i, (s, seq, _) in enumerate(episode.order) if s == "joints" and seq == 2)
+    held_back = good.pop(late_joints)  # joints seq 2 comes after seq 3 below: seq_backwards, then resent
+    no_header = joints_pb2.JointState().SerializeToString()
+    ahead = header(stream="wrench", uid=uid, seq=97, wall_ns=time.time_ns() + 60 * 10**9)
+    big = stream_message("wrench", header(stream="wrench", uid=uid), 0)
+    big.left.force_n.x = 1.0
+    oversized = big.SerializeToString() + b"\x00" * (65 * 1024)  # field 0 padding: never parsed, too big
+    bad = [
+        (key("st-1", "telemetry"), enc("joints"), b"\x08\x01", "unknown_stream"),
+        ("m2r/other/master/st-1/joints", enc("joints"), b"\x08\x01", "unknown_stream"),
+        (key("st-3", "joints"), enc("joints"), b"\x08\x01", "unknown_station"),
+        (key("st-1", "wrench"), enc("wrench"), oversized, "oversized"),
+        (key("st-1", "joints"), enc("joints"), b"\x0a\xff\xff\xff\xff\x0f garbage", "undecodable"),
+        (key("st-1", "joints"), enc("wrench"), good[5][2], "wrong_schema"),
+        (key("st-1", "joints"), "zenoh/bytes", good[5][2], "wrong_schema"),
+        (key("st-2", "joints"), enc("joints"),
+         joints_pb2.JointState(header=header(station="st-1", uid=uid, seq=99)).SerializeToString(),
+         "header_mismatch"),
+        (key("st-1", "joints"), enc("joints"),
+         wrench_pb2.Wrench(header=header(stream="wrench", uid=uid, seq=98)).SerializeToString(),
+         "header_mismatch"),
+        (key("st-1", "joints"), enc("joints"), no_header, "header_mismatch"),
+        (key("st-1", "stereo"), enc("stereo"), b"", "header_mismatch"),  # an empty StereoFrame: no header
+        (key("st-1", "stereo"), enc("stereo"),
+         stereo_pb2.StereoFrame(header=header(stream="wrench", uid=uid, seq=96)).SerializeToString(),
+         "header_mismatch"),
+        (key("st-1", "stereo"), enc("stereo"), b"\x0a\x02\x0a", "undecodable"),
+        (key("st-1", "wrench"), enc("wrench"), wrench_pb2.Wrench(header=ahead).SerializeToString(),
+         "future_timestamp"),
+    ]  # fmt: skip
+    rng = random.Random(1)
+    batch = list(good)
+    for sample in bad:  # spread through the batch, after the episode has opened
+        batch.insert(rng.randrange(5, len(batch)), sample[:3])
+    batch.insert(len(batch) // 2, good[10])  # a duplicate
+    joints3_payload = next(p for s, seq, p in episode.order if s == "joints" and seq == 3)
+    joints3 = next(i for i, s in enumerate(batch) if s[2] == joints3_payload)
+    batch.insert(joints3 + 1, held_back)  # seq 2 live after 3
+    end = (key("st-1", "events"), enc("events"), _end_payload(episode))
+    ingestor.handle_samples([*batch, end])
+
+    snap = ingestor.counters.snapshot()
+    expected = {}
+    for *_, reason in bad:
+        expected[reason] = expected.get(reason, 0) + 1
+    expected["seq_backwards"] = 1
+    assert dict(snap.rejected) == expected
+    assert snap.stations["st-1"].duplicates_dropped == 1
+    assert snap.stations["st-1"].rejected == {
+        "oversized": 1, "undecodable": 2, "wrong_schema": 2, "header_mismatch": 4, "future_timestamp": 1,
+        "seq_backwards": 1,
+    }  # fmt: skip
+    assert snap.stations["st-2"].rejected == {"header_mismatch": 1}  # named by its key
+    assert not net.acks  # joints seq 2 is missing: asked from the spool
+    ingestor.tick()
+    [(_, quid, stream, request, query_id)] = net.queries
+    assert (stream, [(r.first, r.last) for r in request.ranges]) == ("joints", [(2, 2)])
+    ingestor.handle(Reply("st-1", quid, "joints", query_id, enc("joints"), held_back[2]))
+    ingestor.handle(QueryDone("st-1", quid, "joints", query_id))
+    assert [a.status for a in net.acks] == [delivery_pb2.EpisodeStatus.EPISODE_STATUS_COMMITTED]
+    with Catalog.open_readonly(tmp_path) as catalog:
+        record = catalog.get(uid)
+    assert record.lost == 0 and record.duplicates_dropped == 1 and record.gaps_requested == 1
+    assert record.messages == len(episode.order) + 1  # the end event included
+    contents = read_shard(tmp_path / record.path)
+    spool = episode.spool()
+    for stream, items in contents.messages.items():
+        if stream != "events":
+            assert dict(items) == spool[stream], stream
+    assert ingestor.counters.snapshot().stations["st-1"].messages_written == record.messages
+    ingestor.shutdown()
+
+
+def _shuffled(episode: FakeEpisode, rng: random.Random) -> list[tuple[str, int, bytes]]:
+    """The episode with local reorderings, duplicates and drops, like a lossy, reordering network."""
+    order = list(episode.order)
+    out = []
+    for item in order:
+        r = rng.random()
+        if r < 0.05:
+            continue  # lost live: fetched from the spool after the end, or counted lost
+        out.append(item)
+        if r < 0.10:
+            out.append(item)  # duplicated
+    for _ in range(len(out) // 20):  # a few swaps of neighbours (seq_backwards for the later one)
+        i = rng.randrange(1, len(out) - 1)
+        out[i], out[i + 1] = out[i + 1], out[i]
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_hot_path_agrees_with_the_reference_path(tmp_path: Path, seed: int) -> None:
+    rng = random.Random(seed)
+    episodes = [
+        build_episode(f"st-{k}", {"joints": 40, "wrench": 90, "gaze": 40, "stereo": 4}) for k in (1, 2)
+    ]
+    streams = []
+    for ep in episodes:
+        ep.captured = len(ep.order)
+        streams.append(_shuffled(ep, rng))
+    # Interleave the stations in runs, like a burst; then both ends.
+    mixed: list[tuple[str, str, bytes]] = []
+    cursors = [0, 0]
+    while any(c < len(s) for c, s in zip(cursors, streams, strict=True)):
+        k = rng.randrange(2)
+        run = streams[k][cursors[k] : cursors[k] + rng.randrange(1, 40)]
+        cursors[k] += len(run)
+        mixed += [(key(episodes[k].station, s), enc(s), p) for s, _, p in run]
+    ends = [(key(ep.station, "events"), enc("events"), _end_payload(ep)) for ep in episodes]
+    if seed % 2:
+        mixed += ends  # ended: committed, or waiting for its gaps
+
+    fast, fast_net = make(tmp_path / "fast")
+    ref, ref_net = make(tmp_path / "ref")
+    slow = []
+    fast._on_live = lambda *sample: (slow.append(sample), Ingestor._on_live(fast, *sample))
+    i = 0
+    while i < len(mixed):
+        n = rng.randrange(1, 300)
+        fast.handle_samples(mixed[i : i + n])
+        i += n
+    assert 0 < len(slow) < len(mixed) // 3  # both paths taken, most samples inline
+    for sample in mixed:
+        ref._on_live(*sample)  # the reference path, one sample at a time
+
+    a, b = fast.counters.snapshot(), ref.counters.snapshot()
+    assert a.stations == b.stations and a.rejected == b.rejected and a.events == b.events
+    assert a.bytes_written == b.bytes_written
+    assert [q[2:] for q in fast_net.queries] == [q[2:] for q in ref_net.queries]
+    assert [(x.episode_uid, x.status) for x in fast_net.acks] == [
+        (x.episode_uid, x.status) for x in ref_net.acks
+    ]
+    assert fast.open_episodes.keys() == ref.open_episodes.keys()
+    for uid, ep in fast.open_episodes.items():
+        other = ref.open_episodes[uid]
+        for s in ep.streams:
+            x, y = ep.streams[s], other.streams[s]
+            assert (x.below, x.above, x.max_seen) == (y.below, y.above, y.max_seen), s
+        assert (ep.first_wall_ns, ep.last_wall_ns, ep.first_mono_ns, ep.last_mono_ns) == (
+            other.first_wall_ns, other.last_wall_ns, other.first_mono_ns, other.last_mono_ns,
+        )  # fmt: skip
+        assert ep.bytes_payload == other.bytes_payload and ep.duplicates == other.duplicates
+    fast.shutdown()
+    ref.shutdown()
+    for shard in sorted((tmp_path / "fast" / "shards").glob("*/*.mcap*")):
+        twin = tmp_path / "ref" / shard.relative_to(tmp_path / "fast")
+        got = sorted((s, m.sequence, m.log_time, m.data) for s, m in salvage_chunks(shard).messages)
+        want = sorted((s, m.sequence, m.log_time, m.data) for s, m in salvage_chunks(twin).messages)
+        assert got == want, shard.name
+
+
+def test_the_service_drains_a_burst_in_batches_with_bad_samples_inside(router, home: Path) -> None:
+    with running_ingest(router.endpoint, home) as ingest, FakeMaster(router.endpoint, "station-1") as master:
+        master.wait_for_subscriber()
+        episode = master.new_episode({"joints": 500, "wrench": 2500, "gaze": 600, "stereo": 10})
+        bad = joints_pb2.JointState(header=header(station="station-1", uid=episode.uid, seq=10**6))
+        master.publish(episode, upto=len(episode.order) // 3)
+        for _ in range(3):
+            master.publishers["joints"].put(b"\x0a\xff\xff\xff\xff\x0f garbage")  # undecodable
+            master.publishers["joints"].put(bad.SerializeToString()[:-2])  # truncated: undecodable
+        master.publish(episode)
+        master.end(episode)
+        assert master.wait_acked([episode.uid], timeout_s=30)
+        record = wait_committed(home, [episode.uid])[episode.uid]
+        assert wait_until(lambda: ingest.counters.snapshot().rejected["undecodable"] == 6)
+    assert record.status == "committed" and record.lost == 0 and record.duplicates_dropped == 0
+    assert record.messages == len(episode.order) + 1
+    assert ingest.batches >= 1 and 1 < ingest.batch_max_samples <= BATCH_MAX_SAMPLES
+    assert dict(ingest.counters.snapshot().rejected) == {"undecodable": 6}
+
+
+def test_data_streams_are_decoded_as_far_as_their_header_and_top_level_framing() -> None:
+    limits = Limits(max_payload_bytes=1 << 16, future_tolerance_ns=5 * 10**9)
+    good = stream_message("joints", header(), 1)
+    payload = good.SerializeToString()
+    now = time.time_ns()
+    accepted = validate_live(key("st-1", "joints"), enc("joints"), payload, now, FLEET, limits)
+    assert accepted.payload is payload and accepted.seq == 0
+    assert accepted.message.header.SerializeToString() == good.header.SerializeToString()
+    # A nested field the ingest never reads is stored as received, even when its contents are not a
+    # message (field 2 `left`, length 3, three bytes that do not parse as ArmJoints) ...
+    odd = header().SerializeToString()
+    odd = b"\x0a" + bytes([len(odd)]) + odd + b"\x12\x03\xff\xff\xff"
+    assert validate_live(key("st-1", "joints"), enc("joints"), odd, now, FLEET, limits).seq == 0
+    # ... but a broken top-level field is undecodable, and stereo frames are decoded whole.
+    for broken in (payload[:-3], odd[:-1], payload + b"\x12\x7f"):
+        with pytest.raises(WireError) as info:
+            validate_live(key("st-1", "joints"), enc("joints"), broken, now, FLEET, limits)
+        assert info.value.reason == "undecodable"
+    frame = stream_message("stereo", header(stream="stereo"), 1).SerializeToString()
+    assert validate_live(key("st-1", "stereo"), enc("stereo"), frame, now, FLEET, limits).message.left.jpeg
+    odd_frame = header(stream="stereo").SerializeToString()
+    odd_frame = b"\x0a" + bytes([len(odd_frame)]) + odd_frame + b"\x12\x03\xff\xff\xff"
+    with pytest.raises(WireError) as info:
+        validate_live(key("st-1", "stereo"), enc("stereo"), odd_frame, now, FLEET, limits)
+    assert info.value.reason == "undecodable"
+
+
+def test_the_inbox_hands_over_everything_queued_at_once() -> None:
+    inbox = Inbox(max_bytes=1 << 20)
+    inbox.put("a", 10)
+    inbox.put_control("b")
+    assert inbox.drain() == ["a", "b"] and inbox.drain() == [] and inbox.queued_bytes == 0
+    t0 = time.monotonic()
+    inbox.wait(0.05)  # nothing queued: waits the whole timeout
+    assert time.monotonic() - t0 >= 0.04
+    inbox.put_control("c")
+    t0 = time.monotonic()
+    inbox.wait(5.0)  # something queued: returns at once
+    assert time.monotonic() - t0 < 1.0 and inbox.drain() == ["c"]
+    inbox.close()
+    inbox.wait(5.0)  # closed: never waits
+    assert not inbox.put_control("d") and inbox.drain() == []
