@@ -4,8 +4,9 @@ Shards: episodes committed by the real ingest (the transport benchmark's, or mad
 synthetic stations replaying the recorded master episode). The dataset path is trainer.dataset:
 build_corpus decodes every shard once into its cache (M2R_HOME/cache/*.safetensors), a second build reads
 the cache, and the training loop (trainer.loop.train) draws batches from the StepDataset through its
-DataLoader (uint8 → float per item, collate). The baseline is the same loop, the same network and
-initial weights and the same samples, fed from batches already collated as float tensors in memory.
+DataLoader (one gather per tensor and uint8 → float per batch: StepDataset.__getitems__). The baseline is
+the same loop, the same network and initial weights and the same samples, fed from batches already
+collated as float tensors in memory.
 Data wait = the time the DataLoader alone takes to produce the epoch's batches, over the epoch's time.
 Rates are per CPU-second of the training thread (torch at 1 intra-op thread, no loader workers: all the
 work is on that thread), so the neighbours' load does not skew the pair; wall-clock rates are shown too.
@@ -39,15 +40,15 @@ def main() -> None:
     report = Report("train_input", "Training input pipeline (cpu profile)")
     report.how = (
         "trainer.loop.train on one network of the `cpu` profile, one epoch over the same samples: fed by "
-        "the trainer.dataset StepDataset built from the shard cache (DataLoader, per-item uint8→float, "
-        "collate) vs fed by the same batches pre-collated in memory; same initial weights, alternated."
+        "the trainer.dataset StepDataset built from the shard cache (DataLoader, one gather and uint8→float "
+        "per batch) vs fed by the same batches pre-collated in memory; same initial weights, alternated."
     )
     import torch
-    from torch.utils.data import ConcatDataset, DataLoader
+    from torch.utils.data import DataLoader
     from torch.utils.data._utils.collate import default_collate
 
     from trainer.dataset.build import build_corpus
-    from trainer.loop import LoopConfig, train
+    from trainer.loop import LoopConfig, collate, train
     from trainer.policy_spec import subtask_spec
     from trainer.profiles import get_profile
 
@@ -84,10 +85,9 @@ def main() -> None:
         cases = cases[:2]
     for subtask, role in cases:
         ds = corpus.train[subtask]
-        times = max(1, -(-samples // len(ds)))
-        data = ConcatDataset([ds] * times)
-        n = min(samples, len(data))
-        data = torch.utils.data.Subset(data, list(range(n)))
+        n = samples
+        # the steps repeated up to n; a Subset hands the loader's batches to StepDataset.__getitems__
+        data = torch.utils.data.Subset(ds, [i % len(ds) for i in range(n)])
         g = torch.Generator().manual_seed(0)
         order = torch.randperm(n, generator=g).tolist()
         batches = [
@@ -122,7 +122,7 @@ def main() -> None:
                 out.append(n / (time.thread_time() - t0))
                 wall[path].append(hist["samples_per_s"])
             t0 = time.thread_time()
-            for _batch in DataLoader(data, batch_size=profile.batch_size, shuffle=True):
+            for _batch in DataLoader(data, batch_size=profile.batch_size, shuffle=True, collate_fn=collate):
                 pass
             data_s.append(time.thread_time() - t0)
         med = lambda x: sorted(x)[len(x) // 2]  # noqa: E731
@@ -158,7 +158,7 @@ def main() -> None:
     for name, r, wait in summary:
         if r < 0.90 or wait >= 0.10:
             report.note(
-                f"{name}: producing a batch from the StepDataset (per-item indexing, uint8→float, collate) "
+                f"{name}: producing a batch from the StepDataset (one gather per tensor, uint8→float) "
                 f"takes {100 * wait:.0f} % of the step; the network's forward/backward is the rest."
             )
     for name, r, wait in summary:
@@ -181,9 +181,11 @@ def _loader_profile(data, profile) -> str:
 
     from torch.utils.data import DataLoader
 
+    from trainer.loop import collate
+
     prof = cProfile.Profile()
     prof.enable()
-    for _batch in DataLoader(data, batch_size=profile.batch_size, shuffle=True):
+    for _batch in DataLoader(data, batch_size=profile.batch_size, shuffle=True, collate_fn=collate):
         pass
     prof.disable()
     st = pstats.Stats(prof)

@@ -259,7 +259,7 @@ def _batches(
             sampler=sampler,
             num_workers=cfg.num_workers,
             drop_last=False,
-            collate_fn=_collate,
+            collate_fn=collate,
         )
         return loader, len(loader)
     if isinstance(data, Sequence):
@@ -276,7 +276,7 @@ def _batches(
     return data, (len(data) if hasattr(data, "__len__") else None)
 
 
-def _collate(batch):
+def collate(batch):
     """A dataset that fetches whole batches (`__getitems__` returning a dict, e.g. trainer.dataset's
     StepDataset) has collated them already; per-item datasets are collated as torch does."""
     return batch if isinstance(batch, Mapping) else default_collate(batch)
