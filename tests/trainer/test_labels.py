@@ -74,7 +74,10 @@ def test_mark_train_auto_review(recorded_home: Path, tmp_path: Path, capsys) -> 
     assert sources == {first: "manual", second: "manual", **dict.fromkeys(rest, "auto")}
     split = corpus.train if first in corpus.train_uids else corpus.val
     ds = split["GraspCap"]
-    assert ds.phase[ds.table.episode_slice(first)].tolist() == [float(p) for p in manual.phase]
+    rows = ds.table.episode_slice(first)
+    # the label file covers every step; the dataset keeps the ones that move (its `step` says which)
+    assert ds.phase[rows].tolist() == [float(manual.phase[k]) for k in ds.table.step[rows]]
+    assert len(ds.table.step[rows]) > steps // 2
 
 
 def test_unlabelled_episodes_stay_out_of_dual_action_and_bad_marks_are_refused(
