@@ -38,6 +38,7 @@ from typing import Any
 import safetensors.torch
 import torch
 from safetensors import SafetensorError
+from safetensors.torch import load as weights_from_bytes  # tensors only, never code
 from torch import nn
 
 from services.common.errors import ConfigError
@@ -400,7 +401,7 @@ def load_version(
             raise IntegrityError(f"{path / fname}: named by config.json but not in the manifest")
         try:
             # safetensors parsed from bytes: tensors only, never code (not torch.load).
-            weights[name] = safetensors.torch.load(v.files[fname])
+            weights[name] = weights_from_bytes(v.files[fname])
         except SafetensorError as e:
             raise IntegrityError(f"{path / fname}: not a safetensors file: {e}") from None
     return ModelVersion(
