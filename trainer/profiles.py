@@ -10,7 +10,8 @@
 
 The fovea is always half the global view (the paper's 128/256), so a gaze in normalised coordinates means
 the same crop in every profile. Every profile leaves the demonstrator's waits out and trains the nets that
-read the state on noisy states with corrective targets (trainer.dataset.augment; ours, not the paper's). `network_config(kind)` turns a profile into a network's config dataclass.
+read the state on noisy states with corrective targets (trainer.dataset.augment; ours, not the paper's).
+`network_config(kind)` turns a profile into a network's config dataclass.
 """
 
 from __future__ import annotations
