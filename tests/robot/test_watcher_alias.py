@@ -15,6 +15,7 @@ from services.common.keys import FleetKeys
 from services.common.session import open_session
 from services.robot.watcher import ModelWatcher
 from tests.conftest import REPO, m2r_command, wait_until
+from tests.e2e.fleet import stop
 from tests.robot.conftest import POLICY, smoke_version
 from trainer.registry import signing
 
@@ -100,11 +101,8 @@ def test_a_robot_follows_promote_and_rollback_at_the_next_episode(router, tmp_pa
             if each is not None:
                 each.close()
         session.close()
-        server.send_signal(signal.SIGTERM)
         try:
-            code = server.wait(timeout=60)
+            code = stop(server, signal.SIGTERM, 60)
         finally:
-            if server.poll() is None:
-                server.kill()
             log.close()
     assert code == 0, (tmp_path / "serve.log").read_text()[-3000:]
