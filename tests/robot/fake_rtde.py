@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 import tempfile
 import threading
 import time
@@ -96,6 +97,7 @@ class FakeURCell:
         self._listener.close()
         with contextlib.suppress(FileNotFoundError):
             Path(self.address).unlink()
+        shutil.rmtree(self._dir, ignore_errors=True)  # the socket's private directory
 
     # -- the controllers --------------------------------------------------------------------------------
     def _physics(self, hz: float) -> None:
