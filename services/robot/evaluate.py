@@ -340,9 +340,13 @@ class _OracleAction:
 class DemonstrationOracle:
     """A 'policy' that knows the demonstration of the trial's seed: in each subtask, step k moves to where
     the demonstrator's acting arm was k + 1 control periods after the pedal began that subtask (its
-    calibrated encoder state, what the networks learn from); in Rotate it goes through the demonstrated
-    strokes again until the subtask rule says the cap is open. The best a network could imitate, indexed
-    by time; it runs through the robot's whole path (clamps, IK, the subtask rule)."""
+    calibrated encoder state, what the networks learn from); in Rotate, past the demonstration's end, it
+    repeats the demonstration's last regrasp-and-stroke until the subtask rule says the cap is open (going
+    back to Rotate's first step would turn the wrist back with the fingers closed on the cap and drag it
+    shut). The best a network could imitate, indexed by time; it runs through the robot's whole path
+    (clamps, IK, the subtask rule)."""
+
+    REGRASP_OPENING_M = 0.002  # the fingers opening by more than this in one period starts a regrasp
 
     def __init__(self, sequences: dict[str, list[np.ndarray]]) -> None:
         self.sequences = sequences
@@ -354,9 +358,21 @@ class DemonstrationOracle:
         k = self.steps.get(subtask, 0)
         self.steps[subtask] = k + 1
         seq = self.sequences.get(subtask) or [np.asarray(state7)]
-        if subtask == "Rotate":  # the demonstrator strokes until it sees the cap open: so does the oracle
-            return _OracleAction(action7(state7, seq[(k + 1) % len(seq)]))
+        if subtask == "Rotate" and k + 1 >= len(seq):  # strokes on until the cap is open, as the demonstrator
+            c0 = self.last_cycle_start(seq)
+            return _OracleAction(action7(state7, seq[c0 + (k + 1 - len(seq)) % (len(seq) - c0)]))
         return _OracleAction(action7(state7, seq[min(k + 1, len(seq) - 1)]))
+
+    @classmethod
+    def last_cycle_start(cls, seq: list[np.ndarray]) -> int:
+        """The index where the sequence's last regrasp begins (its gripper opens), else 0."""
+        opening = np.flatnonzero(np.diff([float(s[6]) for s in seq]) > cls.REGRASP_OPENING_M)
+        if not len(opening):
+            return 0
+        first = opening[-1]
+        while first > 0 and first - 1 in opening:  # back to the first period of that opening
+            first -= 1
+        return int(first)
 
 
 def demonstration_sequences(

@@ -8,6 +8,7 @@ import os
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from google.protobuf import json_format
 
@@ -127,6 +128,21 @@ def test_trials_start_from_the_policys_validation_episodes(home: Path) -> None:
     assert len({s.episode_uid for s in starts}) == min(6, len(val))  # without replacement while they last
     assert E.trial_starts(mv, home, "A", 6, seed=0) == starts  # seeded
     assert E.trial_starts(mv, home, "B", 2, seed=0)[0].source == "region"  # no validation episode of B
+
+
+def test_the_oracle_repeats_the_last_regrasp_and_stroke_past_the_demonstrated_rotate() -> None:
+    # a wrist turn in yaw, the gripper: closed 0.02 (steps 0-3), open 0.04 (4-5), closed again (6-8)
+    grip = [0.02, 0.02, 0.02, 0.02, 0.03, 0.04, 0.03, 0.02, 0.02]
+    seq = [np.array([0.4, 0.1, 0.2, 0.0, 0.0, 0.1 * i, g]) for i, g in enumerate(grip)]
+    assert E.DemonstrationOracle.last_cycle_start(seq) == 3  # the period in which the fingers start opening
+    oracle = E.DemonstrationOracle({"Rotate": seq})
+    targets = []
+    state = seq[0]
+    for _ in range(14):
+        state = state + oracle.act("Rotate", None, state).action7
+        targets.append(round(float(state[5]) * 10))
+    assert targets == [1, 2, 3, 4, 5, 6, 7, 8, 3, 4, 5, 6, 7, 8]  # never back to Rotate's first step
+    assert E.DemonstrationOracle.last_cycle_start(seq[:4]) == 0  # no regrasp: the whole sequence
 
 
 def test_the_table_shows_the_ceiling_rows_next_to_the_papers() -> None:
