@@ -5,7 +5,7 @@ Frames: stereo 256² global views rendered from the master variant of the sim (s
             simplejpeg.encode_jpeg on the same two arrays (q90, RGB)
     decode  trainer.dataset.episode.decode_view(jpeg, size) (the shard → cache path; the robot runtime's
             view_tensor uses it too) vs simplejpeg.decode_jpeg with the same arguments, at the `cpu`
-            profile's 64² (DCT-scaled decode) and the `paper` profile's 256²; where no resize is left
+            profile's view size (DCT-scaled decode) and the `paper` profile's 256²; where no resize is left
             decode_view returns the decoder's (H, W, 3) buffer as a (3, H, W) view, so the CHW transpose
             happens in the copy its consumers make anyway (read_episode's frames array, view_tensor's stack)
 Rates are per CPU-second of the measuring thread (time.thread_time), in 12 alternating slices per side, the
@@ -59,7 +59,9 @@ def main() -> None:
     from services.sim.scene import SceneConfig
     from services.sim.world import EpisodeSetup, SimWorld
     from trainer.dataset.episode import decode_view
+    from trainer.profiles import get_profile
 
+    cpu = get_profile("cpu").view_size  # what the cpu profile decodes its views to
     world = SimWorld(SceneConfig(variant="master"))
     world.reset(EpisodeSetup((0.47, -0.01), 0.2, 0.2), home_joint_angles(world, home_tip_poses()), 0.085)
     renderer = StereoRenderer(world.model)
@@ -90,10 +92,10 @@ def main() -> None:
             "simplejpeg.encode_jpeg",
         ),
         (
-            "decode to 64² (cpu profile), images/s",
-            lambda j: decode_view(j, 64),
+            f"decode to {cpu}² (cpu profile), images/s",
+            lambda j: decode_view(j, cpu),
             jpegs,
-            lambda j: simplejpeg.decode_jpeg(j, colorspace="RGB", min_height=64, min_width=64),
+            lambda j: simplejpeg.decode_jpeg(j, colorspace="RGB", min_height=cpu, min_width=cpu),
             jpegs,
             "simplejpeg.decode_jpeg (scaled)",
         ),

@@ -56,14 +56,14 @@ def fresh_version(profile_name: str, seed: int = 0) -> FreshVersion:
 
 
 def inputs(profile_name: str, seed: int = 0):
-    """(global_view (E,3,G,G) in [0,1], state7 (7,), wrench (T,12)) of the profile's sizes."""
+    """(view (E,3,V,V) in [0,1], state7 (7,), wrench (T,12)) of the profile's sizes."""
     import torch
 
     from trainer.profiles import get_profile
 
     p = get_profile(profile_name)
     g = torch.Generator().manual_seed(seed)
-    view = torch.rand(2, 3, p.global_size, p.global_size, generator=g)
+    view = torch.rand(2, 3, p.view_size, p.view_size, generator=g)
     state7 = np.array([0.45, -0.1, 0.3, 3.1, 0.05, 0.2, 0.06])
     wrench = np.random.default_rng(seed).normal(size=(p.wrench_window, 12))
     return view, state7, wrench

@@ -77,7 +77,7 @@ def bench_route(robot, loaded, subtask: str, steps: int, warmup: int, threshold:
             t_r = time.perf_counter_ns()
             obs = robot.observe()
             t0 = time.perf_counter_ns()
-            views = view_tensor(obs, loaded.global_size)
+            views = view_tensor(obs, loaded.view_size)
             t1 = time.perf_counter_ns()
             action = loaded.policy.act(subtask, views, obs.state7[arm], obs.wrench[-loaded.wrench_window :])
             t2 = time.perf_counter_ns()

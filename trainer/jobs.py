@@ -104,6 +104,7 @@ def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str
     fields["episodes"] = sorted(corpus.episodes)
     fields["shards"] = sorted(r.sha256 for r in corpus.episodes.values())
     fields["parent"] = parent.version if parent else ""
+    fields["profile_settings"] = asdict(corpus.profile)  # a profile whose sizes changed is another run
     h.update(json.dumps(fields, sort_keys=True, default=str).encode())
     for s in corpus.subtasks:
         for ds in (corpus.train[s], corpus.val[s]):

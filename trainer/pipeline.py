@@ -39,6 +39,8 @@ class SubtaskData:
     # the training steps as the networks that read the state see them (trainer.policy_spec.STATE_READERS):
     # state noise with corrective targets (trainer.dataset.augment); None: `train`
     state_train: Dataset | None = None
+    # the training steps as the gaze MDN sees them: augmented global views (augment.GazeViews); None: `train`
+    gaze_train: Dataset | None = None
 
 
 @dataclass
@@ -97,8 +99,12 @@ def train_policy(
             name = spec.network_name(role)
             steps = spec.training_steps(role)
             source = data[spec.subtask]
-            noisy = role in STATE_READERS and source.state_train is not None
-            train_set = select_steps(source.state_train if noisy else source.train, steps)
+            base = source.train
+            if role in STATE_READERS and source.state_train is not None:
+                base = source.state_train
+            elif role == "gaze" and source.gaze_train is not None:
+                base = source.gaze_train
+            train_set = select_steps(base, steps)
             val_set = select_steps(data[spec.subtask].val, steps)
             if train_set is None or len(train_set) == 0:
                 raise ConfigError(f"{name}: no {steps} steps to train on")

@@ -2,13 +2,16 @@
 
 Per subtask the route recorded in the version's config.json (from trainer.policy_spec) decides the chain:
 
+The view comes at the version's view_size; the gaze MDN and the no-gaze net see it area-averaged to
+global_size, the foveae are cut from the view itself (trainer.profiles).
+
     global   gaze MDN → fovea → global-action net(fovea, state, gaze)
     dual     gaze MDN → fovea → classifier: local → local-action net(fovea), global → global-action net
     force    gaze MDN → fovea → force net(fovea, F/T window)
     no_gaze  no-gaze net(global view, state[, F/T window])
 
     policy_config(specs, profile) → the "subtasks"/"image" part of config.json (trainer side)
-    Policy(model_version).act(subtask, global_view, state7, wrench) → Action (robot side)
+    Policy(model_version).act(subtask, view, state7, wrench) → Action (robot side)
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import torch
 from services.common.errors import ConfigError
 from services.kinematics.state import encode10
 from trainer import batch as K
-from trainer.networks.foveation import foveate
+from trainer.networks.foveation import foveate, global_from_view
 from trainer.normalization import Normalization
 from trainer.policy_spec import SubtaskSpec
 from trainer.profiles import Profile
@@ -43,7 +46,11 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
             }
             for s in specs
         },
-        "image": {"global_size": profile.global_size, "fovea_size": profile.fovea_size},
+        "image": {
+            "global_size": profile.global_size,
+            "fovea_size": profile.fovea_size,
+            "view_size": profile.view_size,
+        },
         "wrench_window": profile.wrench_window,
         "profile": profile.name,
     }
@@ -68,6 +75,8 @@ class Policy:
         self.subtasks: dict[str, dict[str, Any]] = config["subtasks"]
         self.global_size = int(config["image"]["global_size"])
         self.fovea_size = int(config["image"]["fovea_size"])
+        # versions from before view_size cut their foveae from the global view
+        self.view_size = int(config["image"].get("view_size", self.global_size))
         self.device = torch.device(device)
         self.nets = {n: m.to(self.device) for n, m in model_version.build_all().items()}
         self.norm = Normalization.from_dict(model_version.normalization)
@@ -85,20 +94,22 @@ class Policy:
     def act(
         self,
         subtask: str,
-        global_view: torch.Tensor,
+        view: torch.Tensor,
         state7: np.ndarray,
         wrench: np.ndarray | None = None,
     ) -> Action:
-        """One step. global_view (E, 3, G, G) float in [0, 1]; state7 (7,) raw; wrench (T, 12) raw."""
+        """One step. view (E, 3, V, V) float in [0, 1] (V = view_size); state7 (7,) raw; wrench (T, 12)
+        raw."""
         if subtask not in self.subtasks:
             raise ConfigError(
                 f"version {self.version} has no policy for {subtask!r}; has {', '.join(self.subtasks)}"
             )
         spec = self.subtasks[subtask]
-        g = self.global_size
-        view = global_view.to(self.device, torch.float32)[None]  # (1, E, 3, G, G)
-        if view.shape[-2:] != (g, g):
-            raise ValueError(f"global view must be {g}×{g} px for this version, got {tuple(view.shape[-2:])}")
+        v = self.view_size
+        view = view.to(self.device, torch.float32)[None]  # (1, E, 3, V, V)
+        if view.shape[-2:] != (v, v):
+            raise ValueError(f"the view must be {v}×{v} px for this version, got {tuple(view.shape[-2:])}")
+        whole = global_from_view(view, self.global_size)  # (1, E, 3, G, G)
         state = self.norm.normalize(
             self._stat(subtask, K.STATE), torch.as_tensor(encode10(state7), dtype=torch.float32)[None]
         )
@@ -112,9 +123,9 @@ class Policy:
             ).to(self.device)
         route, gaze, p_local = spec["route"], None, None
         if route == "no_gaze":
-            out = self._net(subtask, "no_gaze")(view, state, ft)
+            out = self._net(subtask, "no_gaze")(whole, state, ft)
         else:
-            gaze = self._net(subtask, "gaze").predict(view)  # (1, E, 2)
+            gaze = self._net(subtask, "gaze").predict(whole)  # (1, E, 2)
             fovea = foveate(view, gaze, self.fovea_size)  # (1, E, 3, F, F)
             if route == "dual":
                 p_local = torch.sigmoid(self._net(subtask, "classifier")(fovea)).item()

@@ -8,9 +8,15 @@
            2000-4000 samples/s: ~25 min). lr 1e-3: at the paper's 3e-5 twenty epochs barely learn.
     smoke  32² / 16², tiny widths, 2 epochs: the whole pipeline in about a minute, for tests.
 
-The fovea is always half the global view (the paper's 128/256), so a gaze in normalised coordinates means
-the same crop in every profile. Every profile leaves the demonstrator's waits out and trains the nets that
-read the state on noisy states with corrective targets (trainer.dataset.augment; ours, not the paper's).
+Two image sizes: `view_size`, the camera view the foveae are cropped from (decoded once, cached), and
+`global_size`, what the networks that see the whole view get (the view area-averaged down by an integer
+factor). In the paper both are 256 and the fovea is half of it (128), as in every profile here; a profile
+may cut its foveae from a sharper view than its global one (at the cpu profile's 64² a pixel is 4.6 mm of
+the scene at the cap, 0.74 m from the eyes).
+
+Every profile leaves the demonstrator's waits out, trains the nets that read the state on noisy states
+with corrective targets, and trains the gaze MDN on views with random rectangles painted over them, so that
+it finds the target and not the (human) hands (trainer.dataset.augment; ours, not the paper's).
 `network_config(kind)` turns a profile into a network's config dataclass.
 """
 
@@ -19,7 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from services.common.errors import ConfigError
-from trainer.dataset.augment import IdleSteps, StateNoise
+from trainer.dataset.augment import GazeViews, IdleSteps, StateNoise
 from trainer.networks.classifier import ClassifierConfig
 from trainer.networks.force_net import ForceNetConfig, WrenchTransformerConfig
 from trainer.networks.gaze_mdn import GazeMDNConfig
@@ -31,8 +37,9 @@ from trainer.networks.no_gaze import NoGazeConfig
 @dataclass(frozen=True)
 class Profile:
     name: str
-    global_size: int  # px, square
-    fovea_size: int  # px, square
+    global_size: int  # px, square: the networks that see the whole view (gaze MDN, no-gaze baseline)
+    fovea_size: int  # px, square: the crop around the gaze
+    view_size: int  # px, square: the view foveae are cropped from; a multiple of global_size
     epochs: int
     lr: float
     weight_decay: float
@@ -54,6 +61,14 @@ class Profile:
     # corrective targets for the networks that read the state
     idle: IdleSteps = field(default_factory=IdleSteps)
     state_noise: StateNoise = field(default_factory=StateNoise)
+    gaze_views: GazeViews = field(default_factory=GazeViews)  # the gaze MDN's training views
+
+    def __post_init__(self) -> None:
+        if self.view_size % self.global_size or not self.fovea_size <= self.view_size:
+            raise ConfigError(
+                f"profile {self.name!r}: view {self.view_size} px must be a multiple of the global view's "
+                f"{self.global_size} px and hold the {self.fovea_size} px fovea"
+            )
 
     def network_config(self, kind: str, *, with_wrench: bool = False):
         """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate)."""
@@ -109,6 +124,7 @@ PROFILES: dict[str, Profile] = {
         name="paper",
         global_size=256,
         fovea_size=128,
+        view_size=256,
         epochs=300,
         lr=3e-5,
         weight_decay=0.01,
@@ -129,6 +145,7 @@ PROFILES: dict[str, Profile] = {
         name="cpu",
         global_size=64,
         fovea_size=32,
+        view_size=64,
         epochs=20,
         lr=1e-3,
         weight_decay=0.01,
@@ -149,6 +166,7 @@ PROFILES: dict[str, Profile] = {
         name="smoke",
         global_size=32,
         fovea_size=16,
+        view_size=32,
         epochs=2,
         lr=1e-3,
         weight_decay=0.01,

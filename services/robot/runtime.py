@@ -50,7 +50,7 @@ class LoadedPolicy:
 
     version: str
     policy: object  # trainer.policy.Policy
-    global_size: int
+    view_size: int  # px of the view the policy takes (trainer.profiles)
     wrench_window: int
     ablation: str
     profile: str
@@ -75,7 +75,7 @@ class LoadedPolicy:
         return cls(
             version=mv.version,
             policy=policy,
-            global_size=policy.global_size,
+            view_size=policy.view_size,
             wrench_window=int(config.get("wrench_window", 0)),
             ablation=ablations.pop() if len(ablations) == 1 else "mixed",
             profile=str(config.get("profile", mv.provenance.profile)),
@@ -231,7 +231,7 @@ class PolicyRuntime:
                 sent = robot.hold("stale_observation")
             else:
                 arm = policy.arms.get(subtask, ACTING_ARM[subtask])
-                views = view_tensor(obs, policy.global_size)
+                views = view_tensor(obs, policy.view_size)
                 window = obs.wrench[-policy.wrench_window :] if policy.wrench_window else obs.wrench
                 t1 = time.perf_counter_ns()
                 action = policy.policy.act(subtask, views, obs.state7[arm], window)

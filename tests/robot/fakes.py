@@ -97,7 +97,7 @@ def scripted_policy(script, on_act=None, version: str = "v0001") -> LoadedPolicy
     return LoadedPolicy(
         version=version,
         policy=ScriptedNet(script, on_act),
-        global_size=32,
+        view_size=32,
         wrench_window=8,
         ablation="none",
         profile="test",

@@ -220,7 +220,7 @@ def test_every_ablation_runs_its_own_route(tmp_path, ablation: str, routes: dict
             obs = robot.observe()
             from services.robot.runtime import view_tensor
 
-            views = view_tensor(obs, loaded.global_size)
+            views = view_tensor(obs, loaded.view_size)
             arm = loaded.arms[subtask]
             action = loaded.policy.act(subtask, views, obs.state7[arm], obs.wrench[-loaded.wrench_window :])
             assert action.route in expected and action.action7.shape == (7,)

@@ -30,10 +30,12 @@ def normalization() -> Normalization:
     )
 
 
-def make_version(home: Path, *, subtasks=("GraspBottle",), ablation: str = "none", parent: str = "") -> Path:
-    """A signed smoke-profile version of freshly initialised networks under home/models."""
+def make_version(
+    home: Path, *, subtasks=("GraspBottle",), ablation: str = "none", parent: str = "", profile=None
+) -> Path:
+    """A signed version (smoke profile unless given) of freshly initialised networks under home/models."""
     torch.manual_seed(0)
-    profile = get_profile("smoke")
+    profile = profile or get_profile("smoke")
     specs = policy_specs(ablation, tuple(subtasks))
     networks = {}
     for spec in specs:

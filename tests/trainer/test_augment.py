@@ -1,5 +1,5 @@
-"""Closed-loop robustness of the training data: waits left out, state noise with corrective targets, and
-the normalisation floor of near-constant state features."""
+"""Closed-loop robustness of the training data: waits left out, state noise with corrective targets, the
+gaze MDN's augmented views, and the normalisation floor of near-constant state features."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ from hypothesis import strategies as st
 
 from services.kinematics.state import action7, apply_action7, encode10
 from trainer import batch as K
-from trainer.dataset.augment import IdleSteps, StateNoise
-from trainer.dataset.torch_data import STATE_MIN_STD, NoisyStates, fit_normalization
+from trainer.dataset.augment import GazeViews, IdleSteps, StateNoise
+from trainer.dataset.torch_data import STATE_MIN_STD, AugmentedGazeViews, NoisyStates, fit_normalization
+from trainer.networks.foveation import px_from_normalised
 from trainer.normalization import Normalization
 from trainer.pipeline import SubtaskData, select_steps, train_policy
 from trainer.policy_spec import STATE_READERS
@@ -111,11 +112,19 @@ def test_only_the_networks_that_read_the_state_train_on_noisy_states(recorded_ho
         return real_train(net, train_set, val_set, cfg, **kw)
 
     monkeypatch.setattr(P, "train", spy)
-    train_policy({"GraspCap": SubtaskData(ds, None, state_train=noisy)}, smoke, progress=False)
+    views = AugmentedGazeViews(ds, GazeViews(), seed=0)
+    train_policy(
+        {"GraspCap": SubtaskData(ds, None, state_train=noisy, gaze_train=views)}, smoke, progress=False
+    )
     for name, source in seen.items():
         role = name.split(".", 1)[1]
         assert (source is noisy) == (role in STATE_READERS), name
-    assert "GraspCap.global" in seen and "GraspCap.local" in seen
+        assert (source is views) == (role == "gaze"), name  # only the gaze MDN sees painted views
+    assert "GraspCap.global" in seen and "GraspCap.local" in seen and "GraspCap.gaze" in seen
+    assert isinstance(data.gaze_train, AugmentedGazeViews)  # the profile's default
+    item, clean = views[0], ds[0]
+    assert not torch.equal(item[K.GLOBAL_VIEW], clean[K.GLOBAL_VIEW])
+    assert torch.equal(item[K.FOVEA], clean[K.FOVEA]) and torch.equal(item[K.ACTION], clean[K.ACTION])
 
 
 def test_a_batch_fetched_at_once_equals_the_collated_items(recorded_home, tmp_path):
@@ -137,3 +146,46 @@ def test_a_batch_fetched_at_once_equals_the_collated_items(recorded_home, tmp_pa
     assert got[K.STATE].shape == (2, K.STATE_DIM) and torch.equal(
         got[K.FOVEA], ds.__getitems__([1, 4])[K.FOVEA]
     )
+
+
+def _marker_views(n: int = 8, size: int = 32):
+    """(n, 2, 3, size, size) black views with one white pixel per eye and the gaze on it."""
+    rng = np.random.default_rng(0)
+    views = torch.zeros(n, 2, 3, size, size)
+    px = torch.from_numpy(rng.integers(8, size - 8, (n, 2, 2)))
+    px[:, 1, 1] = px[:, 0, 1]  # same row in both eyes, like a rectified stereo pair
+    for i in range(n):
+        for e in range(2):
+            views[i, e, :, px[i, e, 1], px[i, e, 0]] = 1.0
+    gaze = 2 * (px.float() + 0.5) / size - 1
+    return views, gaze
+
+
+def test_a_shifted_gaze_view_moves_the_scene_and_its_gaze_target_alike():
+    views, gaze = _marker_views()
+    plain_shift = GazeViews(rects=0, shift=0.2, gain=0.0, bias=0.0)
+    out, moved = plain_shift.apply(views, gaze, torch.Generator().manual_seed(1))
+    assert out.shape == views.shape and not torch.equal(moved, gaze)
+    for i in range(len(views)):
+        for e in range(2):
+            yx = (out[i, e, 0] == 1.0).nonzero()
+            assert len(yx) == 1, "the marker stays one pixel (no interpolation)"
+            target = px_from_normalised(moved[i, e], 32).floor().long()
+            assert (yx[0, 1], yx[0, 0]) == (target[0], target[1])
+        assert torch.equal(moved[i, 0] - gaze[i, 0], moved[i, 1] - gaze[i, 1])  # one shift for both eyes
+
+
+def test_gaze_views_paint_rectangles_and_leave_the_rest_alone():
+    views = torch.rand(64, 2, 3, 32, 32)
+    gaze = torch.zeros(64, 2, 2)
+    out, same_gaze = GazeViews(gain=0.0, bias=0.0).apply(views, gaze, torch.Generator().manual_seed(0))
+    assert torch.equal(same_gaze, gaze)  # no shift by default
+    changed = (out != views).any(dim=2)  # (B, E, H, W)
+    assert 0.1 < changed.float().mean() < 0.9
+    # outside the rectangles the view is untouched
+    assert torch.equal(out[~changed[:, :, None].expand_as(out)], views[~changed[:, :, None].expand_as(out)])
+    off, _ = GazeViews(fraction=0.0).apply(views, gaze, torch.Generator().manual_seed(0))
+    assert torch.equal(off, views)
+    with pytest.raises(ValueError):
+        GazeViews(side=(0.5, 0.2))
+    assert not GazeViews(rects=0, gain=0.0, bias=0.0).enabled and GazeViews().enabled

@@ -19,7 +19,8 @@ from trainer.dataset import episode as episode_mod
 from trainer.dataset.build import build_corpus, split_episodes
 from trainer.dataset.episode import DatasetError, EpisodeStreams, cache_path, load_cache
 from trainer.dataset.steps import episode_steps
-from trainer.networks.foveation import foveate
+from trainer.dataset.torch_data import StepDataset, fit_normalization
+from trainer.networks.foveation import foveate, global_from_view
 from trainer.profiles import get_profile
 
 SMOKE = get_profile("smoke")
@@ -44,7 +45,7 @@ def synthetic_streams(*, gaze_gap_s: tuple[float, float] | None = None) -> Episo
     return EpisodeStreams(
         episode_uid="synthetic",
         sha256="00" * 32,
-        global_size=8,
+        view_size=8,
         frames_t_ns=f_t,
         frames=frames,
         joints_t_ns=j_t,
@@ -86,6 +87,20 @@ def test_the_f_t_window_is_padded_at_the_episode_start_and_stale_streams_drop_st
     assert [int(t / MS) for t in gap.t_ns] == [250, 350, 450, 550, 650]
     assert gap.dropped == 2
     assert episode_steps(synthetic_streams(), "Rotate", rate_hz=10, window=4) is None  # no such span
+
+
+def test_foveae_are_cut_from_the_sharp_view_and_global_views_are_its_block_means() -> None:
+    ep = synthetic_streams()
+    ep.frames = np.random.default_rng(0).integers(0, 256, ep.frames.shape, dtype=np.uint8)  # 8² views
+    ep.gaze[:] = [0.3, -0.2]
+    table = episode_steps(ep, "GraspBottle", rate_hz=10.0, window=4)
+    ds = StepDataset(table, fit_normalization({"GraspBottle": table}), 4, global_size=4)
+    batch = ds.__getitems__([1, 3])
+    view = torch.from_numpy(table.frames[table.frame_index[[1, 3]]]).float()  # (2, E, 3, 8, 8)
+    assert batch[K.GLOBAL_VIEW].shape == (2, 2, 3, 4, 4) and batch[K.FOVEA].shape == (2, 2, 3, 4, 4)
+    assert torch.allclose(batch[K.GLOBAL_VIEW], global_from_view(view, 4).round() / 255, atol=1e-6)
+    assert torch.equal(batch[K.FOVEA], foveate(view / 255, batch[K.GAZE], 4))  # at the view's pixels
+    assert torch.equal(batch[K.FOVEA], ds.renormalized(ds.normalization).__getitems__([1, 3])[K.FOVEA])
 
 
 def test_recorded_shards_make_batches_in_the_contract(recorded_home: Path, tmp_path: Path) -> None:
@@ -155,9 +170,9 @@ def test_epochs_read_the_decode_cache_not_the_jpegs(
     assert torch.equal(first.train["GraspBottle"].action, second.train["GraspBottle"].action)
     record = episodes_of(home)[0]
     path = cache_path(home, record.sha256, "smoke")
-    assert load_cache(path, record.sha256, SMOKE.global_size) is not None
+    assert load_cache(path, record.sha256, SMOKE.view_size) is not None
     assert load_cache(path, record.sha256, 64) is None  # another image size: rebuilt, not misread
-    assert load_cache(path, "ff" * 32, SMOKE.global_size) is None
+    assert load_cache(path, "ff" * 32, SMOKE.view_size) is None
 
 
 def test_aborted_episodes_are_left_out_and_a_changed_shard_is_refused(

@@ -13,7 +13,7 @@ from trainer import batch as K
 from trainer.networks import NETWORKS, build_network, network_record
 from trainer.networks.classifier import Classifier, ClassifierConfig
 from trainer.networks.force_net import ForceNet, ForceNetConfig, WrenchTransformerConfig, attention_rollout
-from trainer.networks.foveation import crop_origin_px, foveate, normalised_from_px
+from trainer.networks.foveation import crop_origin_px, foveate, global_from_view, normalised_from_px
 from trainer.networks.gaze_mdn import GazeMDN, GazeMDNConfig
 from trainer.networks.global_action import GlobalAction, GlobalActionConfig
 from trainer.networks.local_action import LocalAction, LocalActionConfig, ResidualBlock
@@ -248,6 +248,16 @@ def test_fovea_clamps_at_the_borders() -> None:
     assert torch.equal(far[0, 0, 0], view[0, 0, 0, :16, 48:])
 
 
+def test_the_global_view_is_the_block_mean_of_a_sharper_view() -> None:
+    view = torch.rand(3, 2, 3, 16, 16)
+    small = global_from_view(view, 4)
+    assert small.shape == (3, 2, 3, 4, 4)
+    assert torch.allclose(small[1, 0, 2, 1, 3], view[1, 0, 2, 4:8, 12:16].mean())
+    assert global_from_view(view, 16) is view  # same size: the view itself
+    with pytest.raises(ValueError, match="integer factor"):
+        global_from_view(view, 6)
+
+
 def test_foveate_keeps_uint8_views() -> None:
     view = torch.randint(0, 255, (1, 2, 3, 32, 32), dtype=torch.uint8)
     assert foveate(view, torch.zeros(1, 2, 2), 16).dtype == torch.uint8
@@ -330,9 +340,17 @@ def test_policy_spec_table() -> None:
 @pytest.mark.parametrize("name", sorted(PROFILES))
 def test_every_profile_builds_every_subtask(name: str) -> None:
     p = get_profile(name)
-    assert p.fovea_size * 2 == p.global_size
+    assert p.fovea_size * 2 == p.global_size and p.view_size % p.global_size == 0
     for ablation in ABLATIONS:
         for subtask in SUBTASKS:
             nets = subtask_spec(subtask, ablation).build(p)
             assert set(nets) == set(subtask_spec(subtask, ablation).roles)
     assert get_profile(name, epochs=1).epochs == 1
+
+
+def test_a_profile_whose_view_cannot_make_its_global_view_is_refused() -> None:
+    assert get_profile("paper").view_size == 256 and get_profile("cpu", view_size=128).view_size == 128
+    with pytest.raises(ConfigError, match="multiple of the global view"):
+        get_profile("cpu", view_size=96)
+    with pytest.raises(ConfigError, match="hold the 32 px fovea"):
+        get_profile("cpu", global_size=16, view_size=16)

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from services.cli import main as cli
+from services.kinematics.state import encode10
 from tests.trainer.conftest import POLICY, make_version
 from trainer.policy import Policy
 from trainer.registry import aliases, signing, store
@@ -233,6 +234,31 @@ def test_announcement_describes_the_version(home: Path) -> None:
     check_announcement(ann, manifest_bytes, keys)
     with pytest.raises(IntegrityError, match="manifest sha256"):
         check_announcement(ann, manifest_bytes + b" ", keys)
+
+
+def test_a_version_with_a_sharper_view_cuts_its_foveae_from_it(home: Path) -> None:
+    from trainer.networks.foveation import foveate, global_from_view
+    from trainer.profiles import get_profile
+
+    path = make_version(home, subtasks=("GraspBottle",), profile=get_profile("smoke", view_size=64))
+    mv = store.load_version(path, trusted(home))
+    policy = Policy(mv)
+    assert (policy.view_size, policy.global_size, policy.fovea_size) == (64, 32, 16)
+    view = torch.rand(2, 3, 64, 64)
+    state7 = np.array([0.4, 0.1, 0.2, 3.1, 0.0, 1.5, 0.04])
+    out = policy.act("GraspBottle", view, state7)
+    # the chain by hand: gaze on the 32² block means, the fovea at the 64² view's own pixels
+    gaze = policy.nets["GraspBottle.gaze"].predict(global_from_view(view[None], 32))
+    fovea = foveate(view[None], gaze, 16)
+    state = policy.norm.normalize("state", torch.as_tensor(encode10(state7), dtype=torch.float32)[None])
+    raw = policy.nets["GraspBottle.global"](fovea, state, gaze)
+    expected = policy.norm.denormalize("action", raw)[0].detach().numpy()
+    assert np.allclose(out.gaze, gaze[0].numpy()) and np.allclose(out.action7, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="must be 64×64"):
+        policy.act("GraspBottle", torch.rand(2, 3, 32, 32), state7)
+    # a version written before view_size existed cuts its foveae from the global view
+    del mv.config["image"]["view_size"]
+    assert Policy(mv).view_size == 32
 
 
 @pytest.mark.parametrize("ablation", ["none", "no-gaze"])

@@ -3,6 +3,7 @@ zero-motion baseline beside every action net's loss; the same under torchrun wit
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -15,6 +16,7 @@ import torch
 from services.cli.main import main as m2r_main
 from tests.conftest import REPO, free_port, m2r_command
 from tests.trainer.conftest import POLICY, copy_home, episodes_of
+from trainer import profiles
 from trainer.policy import Policy
 from trainer.registry import signing, store
 
@@ -114,7 +116,7 @@ def test_torchrun_ddp_trains_the_smoke_profile_on_recorded_shards(
 
 
 def test_a_run_with_the_same_arguments_and_data_resumes_from_its_checkpoints(
-    recorded_home: Path, tmp_path: Path, capsys
+    recorded_home: Path, tmp_path: Path, capsys, monkeypatch
 ) -> None:
     home = copy_home(recorded_home, tmp_path / "home")
     args = ["train", "--data", str(home), "--profile", "smoke", "--subtask", "GraspBottle", "--epochs", "1"]
@@ -130,3 +132,9 @@ def test_a_run_with_the_same_arguments_and_data_resumes_from_its_checkpoints(
         for key, tensor in first.weights[name].items():
             assert torch.equal(tensor, second.weights[name][key])
     assert [p.name for p in (home / "runs").iterdir()] == [run.name]
+    # the same arguments with a profile whose image sizes changed are another run, not a resume of this one
+    # (its checkpoints would not fit the networks)
+    sharper = dataclasses.replace(profiles.PROFILES["smoke"], view_size=64)
+    monkeypatch.setitem(profiles.PROFILES, "smoke", sharper)
+    assert m2r_main(args) == 0
+    assert len(list((home / "runs").iterdir())) == 2

@@ -100,3 +100,80 @@ class StateNoise:
         noisy[..., ANGLES] = wrap_angle(noisy[..., ANGLES])
         target[..., ANGLES] = wrap_angle(target[..., ANGLES])
         return noisy, target
+
+
+@dataclass(frozen=True)
+class GazeViews:
+    """What the gaze MDN's training views go through: rectangles of random colour painted over the view
+    (`rects` tries per eye, each kept with probability 1/2, sides a random fraction in `side` of the view's),
+    after a shift of the whole view by up to `shift` of its side with the gaze target shifted alike, and a
+    per-channel gain within 1 ± `gain` and offset within ± `bias`; on `fraction` of the steps.
+
+    Why (cpu profile, GraspCap, 120 demonstrations): on the master's validation views the MDN's gaze
+    was within 5-8 px (median, at 256²) of the recorded one, but in the twin it sat 17-37 px beside the
+    cap from the subtask's first step, and the local net, which takes the fovea's centre for its target,
+    closed the fingers there. Painting the robot's left arm out of a twin view moved the prediction 22 px
+    toward the cap: the MDN had learnt where the hands are, not where the cap is, and robot arms are not
+    human hands. Shifting alone (which fixes a regression toward the mean position) did not move the twin
+    error; the painted rectangles make the hands an unreliable cue."""
+
+    fraction: float = 1.0
+    rects: int = 6
+    side: tuple[float, float] = (0.15, 0.45)
+    shift: float = 0.0
+    gain: float = 0.3
+    bias: float = 0.1
+
+    def __post_init__(self) -> None:
+        lo, hi = self.side
+        if not (0.0 <= self.fraction <= 1.0 and 0.0 < lo <= hi <= 1.0 and self.rects >= 0):
+            raise ValueError(f"bad gaze-view augmentation {self}")
+        if not (0.0 <= self.shift < 0.5 and 0.0 <= self.gain < 1.0 and 0.0 <= self.bias < 1.0):
+            raise ValueError(f"bad gaze-view augmentation {self}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.fraction > 0.0 and (self.rects > 0 or self.shift > 0.0 or self.gain + self.bias > 0.0)
+
+    def apply(self, views, gaze, generator):
+        """(B, E, C, H, W) float views in [0, 1] and (B, E, 2) normalised gaze → both, augmented (new
+        tensors). The same shift for both eyes (the stereo disparity is kept), rectangles per eye."""
+        import torch
+        import torch.nn.functional as F
+
+        from trainer.networks.foveation import foveate
+
+        def uniform(*shape):
+            return torch.rand(*shape, generator=generator)
+
+        b, e, c, h, w = views.shape
+        on = uniform(b) < self.fraction  # (B,)
+        out, gaze = views, gaze.clone()
+        m = round(self.shift * h)  # views are square
+        if m:
+            d = torch.randint(-m, m + 1, (b, 2), generator=generator) * on[:, None]
+            padded = F.pad(views.reshape(b * e, c, h, w), (m, m, m, m), mode="replicate")
+            padded = padded.reshape(b, e, c, h + 2 * m, w + 2 * m)
+            # crop the view's size around the shifted centre (pixel centres: + 0.5)
+            cx = 2 * (w / 2 + m + d[:, 0] + 0.5) / (w + 2 * m) - 1
+            cy = 2 * (h / 2 + m + d[:, 1] + 0.5) / (h + 2 * m) - 1
+            centre = torch.stack([cx, cy], -1)[:, None, :].expand(b, e, 2).contiguous()
+            out = foveate(padded, centre, h)
+            gaze[..., 0] -= 2 * d[:, None, 0] / w  # the scene moved by -d px
+            gaze[..., 1] -= 2 * d[:, None, 1] / h
+        if self.gain or self.bias:
+            g = 1 + (uniform(b, e, c, 1, 1) * 2 - 1) * self.gain
+            o = (uniform(b, e, c, 1, 1) * 2 - 1) * self.bias
+            sel = on[:, None, None, None, None]
+            out = out * torch.where(sel, g, torch.ones_like(g)) + torch.where(sel, o, torch.zeros_like(o))
+        ys = torch.arange(h).view(1, 1, h, 1)
+        xs = torch.arange(w).view(1, 1, 1, w)
+        lo, hi = self.side
+        for _ in range(self.rects):
+            keep = (uniform(b, e, 1, 1) < 0.5) & on[:, None, None, None]
+            sh = (lo + uniform(b, e, 1, 1) * (hi - lo)) * h
+            sw = (lo + uniform(b, e, 1, 1) * (hi - lo)) * w
+            y0, x0 = uniform(b, e, 1, 1) * (h - sh), uniform(b, e, 1, 1) * (w - sw)
+            inside = keep & (ys >= y0) & (ys < y0 + sh) & (xs >= x0) & (xs < x0 + sw)  # (B, E, H, W)
+            out = torch.where(inside[:, :, None], uniform(b, e, c, 1, 1), out)
+        return out.clamp(0.0, 1.0), gaze

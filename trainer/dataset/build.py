@@ -32,7 +32,7 @@ from tqdm import tqdm
 from services.ingest.catalog import Catalog, CatalogError, EpisodeRecord
 from trainer.dataset.episode import NO_TRUTH, DatasetError, EpisodeStreams, load_episode
 from trainer.dataset.steps import StepTable, concat, episode_steps
-from trainer.dataset.torch_data import NoisyStates, StepDataset, fit_normalization
+from trainer.dataset.torch_data import AugmentedGazeViews, NoisyStates, StepDataset, fit_normalization
 from trainer.labels.store import LABELLED_SUBTASK, read_labels
 from trainer.normalization import Normalization
 from trainer.pipeline import SubtaskData
@@ -121,12 +121,13 @@ class Corpus:
         return list(self.train)
 
     def subtask_data(self) -> dict[str, SubtaskData]:
-        noise = self.profile.state_noise
+        noise, views = self.profile.state_noise, self.profile.gaze_views
         return {
             s: SubtaskData(
                 self.train[s],
                 self.val[s],
                 state_train=NoisyStates(self.train[s], noise, self.seed) if noise.enabled else None,
+                gaze_train=AugmentedGazeViews(self.train[s], views, self.seed) if views.enabled else None,
             )
             for s in self.train
         }
@@ -174,7 +175,7 @@ def load_streams(
     bar = tqdm(records, desc="episodes (decode/cache)", unit="ep", disable=not progress, leave=False)
     for record in bar:
         out[record.episode_uid] = load_episode(
-            home, record, profile.global_size, profile.name, use_cache=use_cache
+            home, record, profile.view_size, profile.name, use_cache=use_cache
         )
     return out
 
@@ -235,7 +236,7 @@ def build_corpus(
     for note in notes:
         log.info("%s", note)
     tables = {
-        s: {k: concat(v, s, profile.global_size, profile.wrench_window) for k, v in d.items()}
+        s: {k: concat(v, s, profile.view_size, profile.wrench_window) for k, v in d.items()}
         for s, d in per_split.items()
     }
     for s in subtasks:
@@ -256,7 +257,9 @@ def build_corpus(
                 continue
             phase = np.concatenate(phases[s][split])
             known = np.concatenate(known_flags[s][split])
-            out[s] = StepDataset(table, normalization, profile.fovea_size, phase, known)
+            out[s] = StepDataset(
+                table, normalization, profile.fovea_size, phase, known, global_size=profile.global_size
+            )
     used = {uid for s in subtasks for uid in sources[s]}
     return Corpus(
         home=home,

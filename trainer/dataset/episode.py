@@ -1,6 +1,6 @@
-"""One recorded episode as arrays: every stream decoded once, images at the profile's size, cached on disk.
+"""One recorded episode as arrays: every stream decoded once, images at the profile's view_size, cached.
 
-    streams = load_episode(home, record, global_size)      # the cache, else the shard (then cached)
+    streams = load_episode(home, record, view_size, profile)   # the cache, else the shard (then cached)
 
 `EpisodeStreams` holds each stream on its own capture clock (capture_mono_ns: the station's monotonic
 clock, sim time for simulated rigs); trainer.dataset.steps aligns them at the control rate. Nothing here
@@ -35,7 +35,8 @@ from trainer import batch as K
 
 log = logging.getLogger("m2r.trainer.dataset")
 
-CACHE_FORMAT = "m2r.episode-cache/2"  # /2: state7 angles of the turned state frame (kinematics.state)
+# /2: state7 angles of the turned state frame (kinematics.state); /3: frames at the profile's view_size
+CACHE_FORMAT = "m2r.episode-cache/3"
 CACHE_DIR = "cache"
 ARMS = ("left", "right")  # index 0 / 1 of EpisodeStreams.state7
 SUBTASK_NAMES: dict[int, str] = {
@@ -56,7 +57,7 @@ class EpisodeStreams:
 
     episode_uid: str
     sha256: str
-    global_size: int  # px, square: frames are (S, E, 3, G, G)
+    view_size: int  # px, square: frames are (S, E, 3, V, V) (the profile's view_size)
     frames_t_ns: np.ndarray  # (S,) int64
     frames: np.ndarray  # (S, E, 3, G, G) uint8, RGB, eyes in trainer.batch.EYES order
     joints_t_ns: np.ndarray  # (J,) int64
@@ -114,8 +115,8 @@ def _vec(v) -> tuple[float, float, float]:
     return (v.x, v.y, v.z)
 
 
-def read_episode(path: Path, episode_uid: str, sha256: str, global_size: int) -> EpisodeStreams:
-    """Decode a committed shard into EpisodeStreams (JPEGs decoded and resized to global_size)."""
+def read_episode(path: Path, episode_uid: str, sha256: str, view_size: int) -> EpisodeStreams:
+    """Decode a committed shard into EpisodeStreams (JPEGs decoded and resized to view_size)."""
     from services.ingest.shard_reader import READ_ERRORS, read_shard
 
     try:
@@ -152,10 +153,10 @@ def read_episode(path: Path, episode_uid: str, sha256: str, global_size: int) ->
 
     stereo = decoded("stereo")
     s_t = np.array([m.header.capture_mono_ns for m in stereo], dtype=np.int64)
-    frames = np.empty((len(stereo), len(K.EYES), 3, global_size, global_size), dtype=np.uint8)
+    frames = np.empty((len(stereo), len(K.EYES), 3, view_size, view_size), dtype=np.uint8)
     for i, m in enumerate(stereo):
         for e, eye in enumerate(K.EYES):
-            frames[i, e] = decode_view(getattr(m, eye).jpeg, global_size)
+            frames[i, e] = decode_view(getattr(m, eye).jpeg, view_size)
     first = stereo[0]
     image_wh = {eye: (getattr(first, eye).width_px, getattr(first, eye).height_px) for eye in K.EYES}
     if any(w <= 0 or h <= 0 for w, h in image_wh.values()):
@@ -206,7 +207,7 @@ def read_episode(path: Path, episode_uid: str, sha256: str, global_size: int) ->
     return EpisodeStreams(
         episode_uid=episode_uid,
         sha256=sha256,
-        global_size=global_size,
+        view_size=view_size,
         frames_t_ns=s_t[order[1]],
         frames=frames[order[1]],
         joints_t_ns=j_t[order[0]],
@@ -240,7 +241,7 @@ def save_cache(path: Path, ep: EpisodeStreams) -> None:
         "format": CACHE_FORMAT,
         "episode_uid": ep.episode_uid,
         "sha256": ep.sha256,
-        "global_size": str(ep.global_size),
+        "view_size": str(ep.view_size),
         "boundaries": json.dumps(ep.boundaries),
         "end_t_ns": str(ep.end_t_ns),
     }
@@ -254,7 +255,7 @@ def save_cache(path: Path, ep: EpisodeStreams) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def load_cache(path: Path, sha256: str, global_size: int) -> EpisodeStreams | None:
+def load_cache(path: Path, sha256: str, view_size: int) -> EpisodeStreams | None:
     """The cached episode, or None when there is none or it does not fit (then it is rebuilt)."""
     from safetensors import SafetensorError, safe_open
 
@@ -266,7 +267,7 @@ def load_cache(path: Path, sha256: str, global_size: int) -> EpisodeStreams | No
             if (
                 meta.get("format") != CACHE_FORMAT
                 or meta.get("sha256") != sha256
-                or meta.get("global_size") != str(global_size)
+                or meta.get("view_size") != str(view_size)
             ):
                 log.info("%s: stale cache (format/digest/size differ), rebuilding", path)
                 return None
@@ -275,7 +276,7 @@ def load_cache(path: Path, sha256: str, global_size: int) -> EpisodeStreams | No
         return EpisodeStreams(
             episode_uid=meta["episode_uid"],
             sha256=sha256,
-            global_size=global_size,
+            view_size=view_size,
             boundaries=boundaries,
             end_t_ns=int(meta["end_t_ns"]),
             **arrays,
@@ -298,19 +299,19 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def load_episode(home: Path, record, global_size: int, profile: str, *, use_cache: bool = True):
-    """The episode of a catalog record (services.ingest.catalog.EpisodeRecord) at `global_size`: from the
+def load_episode(home: Path, record, view_size: int, profile: str, *, use_cache: bool = True):
+    """The episode of a catalog record (services.ingest.catalog.EpisodeRecord) at `view_size`: from the
     cache when it fits, else decoded from its shard and cached."""
     path = cache_path(home, record.sha256, profile)
     if use_cache:
-        cached = load_cache(path, record.sha256, global_size)
+        cached = load_cache(path, record.sha256, view_size)
         if cached is not None:
             return cached
     shard = Path(home) / record.path
     digest = _file_sha256(shard)
     if digest != record.sha256:
         raise DatasetError(f"{shard}: sha256 {digest} is not the catalog's {record.sha256}")
-    ep = read_episode(shard, record.episode_uid, record.sha256, global_size)
+    ep = read_episode(shard, record.episode_uid, record.sha256, view_size)
     if use_cache:
         try:
             save_cache(path, ep)

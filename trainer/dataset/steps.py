@@ -115,7 +115,7 @@ def episode_steps(
     )
 
 
-def concat(tables: list[StepTable], subtask: str, global_size: int, window: int) -> StepTable:
+def concat(tables: list[StepTable], subtask: str, view_size: int, window: int) -> StepTable:
     """One table from several episodes' tables (empty ones allowed)."""
     tables = [tb for tb in tables if len(tb)]
     if not tables:
@@ -125,7 +125,7 @@ def concat(tables: list[StepTable], subtask: str, global_size: int, window: int)
             episode=np.zeros(0, np.int32),
             step=np.zeros(0, np.int32),
             t_ns=np.zeros(0, np.int64),
-            frames=np.zeros((0, 2, 3, global_size, global_size), np.uint8),
+            frames=np.zeros((0, 2, 3, view_size, view_size), np.uint8),
             frame_index=np.zeros(0, np.int64),
             gaze=np.zeros((0, 2, 2), np.float32),
             state7=np.zeros((0, 7)),

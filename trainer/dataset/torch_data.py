@@ -1,7 +1,8 @@
 """A subtask's steps as a torch Dataset in the batch contract (trainer.batch), normalised.
 
 Images stay uint8 in memory (the global views once per stereo frame, the foveae once per step, cropped
-around the recorded gaze) and become float32 in [0, 1] per item; state, action and wrench are normalised
+around the recorded gaze from the table's views, which may be sharper than the global views: the
+profile's view_size) and become float32 in [0, 1] per batch; state, action and wrench are normalised
 once at construction with the stats named "<subtask>/state", "<subtask>/action", "<subtask>/wrench".
 """
 
@@ -13,9 +14,9 @@ from torch.utils.data import Dataset
 
 from services.kinematics.state import encode10
 from trainer import batch as K
-from trainer.dataset.augment import StateNoise
+from trainer.dataset.augment import GazeViews, StateNoise
 from trainer.dataset.steps import StepTable
-from trainer.networks.foveation import foveate
+from trainer.networks.foveation import foveate, global_from_view
 from trainer.normalization import Normalization
 
 NORMALISED = (K.STATE, K.ACTION, K.WRENCH)
@@ -55,7 +56,8 @@ def fit_normalization(tables: dict[str, StepTable]) -> Normalization:
 
 
 class StepDataset(Dataset):
-    """One subtask's steps; `phase` is (N,) float32 (1 local, 0 global), `phase_known` (N,) bool."""
+    """One subtask's steps; `phase` is (N,) float32 (1 local, 0 global), `phase_known` (N,) bool;
+    `global_size` the global views' side (the table's view size when None; else a divisor of it)."""
 
     def __init__(
         self,
@@ -64,13 +66,17 @@ class StepDataset(Dataset):
         fovea_size: int,
         phase: np.ndarray | None = None,
         phase_known: np.ndarray | None = None,
+        *,
+        global_size: int | None = None,
     ) -> None:
         n = len(table)
         self.table = table
         self.subtask = table.subtask
         self.normalization = normalization
         self.fovea_size = fovea_size
-        self.frames = torch.from_numpy(np.ascontiguousarray(table.frames))  # (S, E, 3, G, G) uint8
+        self.views = torch.from_numpy(np.ascontiguousarray(table.frames))  # (S, E, 3, V, V) uint8
+        self.global_size = int(self.views.shape[-1] if global_size is None else global_size)
+        self.frames = self._global_frames()  # (S, E, 3, G, G) uint8
         self.frame_index = torch.from_numpy(table.frame_index)
         self.gaze = torch.from_numpy(np.ascontiguousarray(table.gaze, dtype=np.float32))
 
@@ -91,21 +97,37 @@ class StepDataset(Dataset):
         self.phase_known = torch.from_numpy(known.copy())
         self.fovea = self._foveae()
 
+    def _global_frames(self) -> torch.Tensor:
+        """The views at global_size, uint8 (the views themselves when the sizes agree)."""
+        if self.global_size == self.views.shape[-1]:
+            return self.views
+        out = torch.empty((*self.views.shape[:3], self.global_size, self.global_size), dtype=torch.uint8)
+        for lo in range(0, len(self.views), _FOVEATE_CHUNK):
+            hi = min(len(self.views), lo + _FOVEATE_CHUNK)
+            small = global_from_view(self.views[lo:hi].to(torch.float32), self.global_size)
+            out[lo:hi] = small.round_().clamp_(0, 255).to(torch.uint8)
+        return out
+
     def _foveae(self) -> torch.Tensor:
-        """(N, E, 3, F, F) uint8 crops around each step's recorded gaze."""
-        n, g = len(self), self.frames.shape[-1]
-        out = torch.empty((n, self.frames.shape[1], 3, self.fovea_size, self.fovea_size), dtype=torch.uint8)
-        if g < self.fovea_size:
-            raise ValueError(f"fovea {self.fovea_size} px is larger than the {g} px global view")
+        """(N, E, 3, F, F) uint8 crops around each step's recorded gaze, from the views."""
+        n, v = len(self), self.views.shape[-1]
+        out = torch.empty((n, self.views.shape[1], 3, self.fovea_size, self.fovea_size), dtype=torch.uint8)
+        if v < self.fovea_size:
+            raise ValueError(f"fovea {self.fovea_size} px is larger than the {v} px view")
         for lo in range(0, n, _FOVEATE_CHUNK):
             hi = min(n, lo + _FOVEATE_CHUNK)
-            out[lo:hi] = foveate(self.frames[self.frame_index[lo:hi]], self.gaze[lo:hi], self.fovea_size)
+            out[lo:hi] = foveate(self.views[self.frame_index[lo:hi]], self.gaze[lo:hi], self.fovea_size)
         return out
 
     def renormalized(self, normalization: Normalization) -> StepDataset:
         """The same steps normalised with other stats (e.g. a parent version's)."""
         return StepDataset(
-            self.table, normalization, self.fovea_size, self.phase.numpy(), self.phase_known.numpy()
+            self.table,
+            normalization,
+            self.fovea_size,
+            self.phase.numpy(),
+            self.phase_known.numpy(),
+            global_size=self.global_size,
         )
 
     def __len__(self) -> int:
@@ -180,4 +202,29 @@ class NoisyStates(Dataset):
             torch.float32
         )
         batch[K.ACTION] = norm.normalize(self._action_stat, torch.from_numpy(action7)).to(torch.float32)
+        return batch
+
+
+class AugmentedGazeViews(Dataset):
+    """A StepDataset whose global views and gaze targets go through trainer.dataset.augment.GazeViews:
+    for the gaze MDN only; a fresh draw every time a step is read, seeded."""
+
+    def __init__(self, base: StepDataset, augment: GazeViews, seed: int = 0) -> None:
+        self.base = base
+        self.augment = augment
+        self.generator = torch.Generator().manual_seed(seed * 1_000_003 + 11)
+        self.phase = base.phase  # trainer.pipeline.select_steps splits by it
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        batch = self.__getitems__([i])
+        return {k: v[0] for k, v in batch.items()}
+
+    def __getitems__(self, indices) -> dict[str, torch.Tensor]:
+        batch = self.base.__getitems__(indices)
+        batch[K.GLOBAL_VIEW], batch[K.GAZE] = self.augment.apply(
+            batch[K.GLOBAL_VIEW], batch[K.GAZE], self.generator
+        )
         return batch

@@ -56,15 +56,16 @@ def classifier_dir(home: Path) -> Path:
 
 def episode_table(home: Path, record: EpisodeRecord, profile: Profile, rate_hz: float) -> StepTable | None:
     """The episode's GraspCap steps (None when it has no GraspCap span)."""
-    ep = load_episode(home, record, profile.global_size, profile.name)
+    ep = load_episode(home, record, profile.view_size, profile.name)
     table = episode_steps(ep, LABELLED_SUBTASK, rate_hz=rate_hz, window=profile.wrench_window)
     return table if table is not None and len(table) else None
 
 
 def _dataset(tables: list[StepTable], phases: list[np.ndarray], profile: Profile) -> StepDataset:
-    table = concat(tables, LABELLED_SUBTASK, profile.global_size, profile.wrench_window)
+    table = concat(tables, LABELLED_SUBTASK, profile.view_size, profile.wrench_window)
     norm = fit_normalization({LABELLED_SUBTASK: table})  # unused by the classifier (fovea only)
-    return StepDataset(table, norm, profile.fovea_size, np.concatenate(phases), np.ones(len(table), bool))
+    phases_all, known = np.concatenate(phases), np.ones(len(table), bool)
+    return StepDataset(table, norm, profile.fovea_size, phases_all, known, global_size=profile.global_size)
 
 
 @dataclass

@@ -1,6 +1,6 @@
-"""Foveation: the fovea is the square crop of the global view around the gaze, per eye (paper: 128×128
-from 256×256; the profiles scale both). A plain integer crop, not differentiable and not interpolated, so
-the fovea's pixels are exactly the global view's.
+"""Foveation: the fovea is the square crop of the view around the gaze, per eye (paper: 128×128 from the
+256×256 global view; a profile may cut it from a sharper view than the global one, trainer.profiles). A
+plain integer crop, not differentiable and not interpolated, so the fovea's pixels are exactly the view's.
 
 Pixel convention (trainer.batch): continuous px, origin at the top-left corner of the top-left pixel; gaze
 in normalised coordinates n = 2·px/size - 1. The pixel the gaze falls in, floor(gaze_px), lands at index
@@ -8,7 +8,8 @@ F // 2 of the crop (the centre pixel for odd F, the lower-right of the four cent
 crop's top-left pixel is floor(gaze_px) - F // 2, clamped to [0, size - F], so a gaze near a border gives
 a crop flush with that border (the gaze is then off-centre).
 
-    foveate(global_view (B, E, C, H, W), gaze (B, E, 2)) → (B, E, C, F, F)
+    foveate(view (B, E, C, H, W), gaze (B, E, 2)) → (B, E, C, F, F)
+    global_from_view(view (..., C, V, V), G) → (..., C, G, G)   area average by the integer factor V/G
 """
 
 from __future__ import annotations
@@ -49,3 +50,18 @@ def foveate(global_view: torch.Tensor, gaze: torch.Tensor, fovea_size: int) -> t
     idx = torch.arange(b * e, device=global_view.device)[:, None, None]
     crops = flat[idx, rows[:, :, None], cols[:, None, :]]  # (BE, F, F, C)
     return crops.permute(0, 3, 1, 2).reshape(b, e, c, fovea_size, fovea_size)
+
+
+def global_from_view(view: torch.Tensor, global_size: int) -> torch.Tensor:
+    """The global view from a larger square view: (..., C, V, V) → (..., C, G, G), each pixel the mean of
+    a (V/G)² block (an area resize by an integer factor). Float in, float out; the view itself when V = G."""
+    v = view.shape[-1]
+    if v == global_size:
+        return view
+    if v % global_size:
+        raise ValueError(f"a {v} px view does not reduce to {global_size} px by an integer factor")
+    lead = view.shape[:-3]
+    flat = view.reshape(-1, *view.shape[-3:])
+    return torch.nn.functional.avg_pool2d(flat, v // global_size).reshape(
+        *lead, view.shape[-3], global_size, global_size
+    )
