@@ -29,7 +29,7 @@ import math
 import re
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +82,7 @@ class TrialStart:
     seed: int
     source: str  # "validation" (a validation episode's start) or "region" (a seeded draw)
     episode_uid: str = ""
+    repeat: int = 0  # how many trials used this start before (TwinRobot.repeat: another arm start, noise)
 
 
 def validation_starts(model_version, home: Path, bottle: str) -> list[TrialStart]:
@@ -117,7 +118,7 @@ def trial_starts(model_version, home: Path, bottle: str, trials: int, seed: int)
     picks: list[int] = []
     while len(picks) < trials:  # every start once (in a seeded order) before any is used again
         picks.extend(int(i) for i in rng.permutation(len(starts)))
-    return [starts[i] for i in picks[:trials]]
+    return [replace(starts[i], repeat=picks[:k].count(i)) for k, i in enumerate(picks[:trials])]
 
 
 # -- running trials -----------------------------------------------------------------------------------
@@ -155,6 +156,7 @@ class TrialResult:
     cap_angle_deg: float
     max_tilt_deg: float
     interventions: dict[str, int]
+    repeat: int = 0  # TrialStart.repeat
 
 
 @dataclass
@@ -195,6 +197,7 @@ def run_trial(
     from services.sim.detectors import TaskMonitor
 
     before = robot.interventions.snapshot()
+    robot.repeat = start.repeat
     robot.begin_episode(start.seed)
     monitor = TaskMonitor(robot.world)
     robot.on_tick = [monitor.update]
@@ -242,6 +245,7 @@ def run_trial(
         cap_angle_deg=math.degrees(o.cap_angle_rad),
         max_tilt_deg=math.degrees(o.max_tilt_rad),
         interventions={k: v - before.get(k, 0) for k, v in after.items() if v - before.get(k, 0)},
+        repeat=start.repeat,
     ), result
 
 

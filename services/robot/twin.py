@@ -70,6 +70,10 @@ class TwinRobot(Robot):
         self.world = None
         self.on_tick: list[Callable[[], None]] = []
         self.seed: int | None = None
+        # which trial from the same seed this is: 0 starts the arms where the seed's demonstration did and
+        # draws its sensor noise; a later one draws the arms' home jitter and the noise afresh, so an
+        # evaluation that uses a start again runs another trial, not the same one (deterministic physics)
+        self.repeat = 0
         self._renderer = None
         self._servos: dict = {}
         self._grip_m = dict.fromkeys(ARMS, GRIPPER_OPEN_MAX_M)
@@ -132,12 +136,13 @@ class TwinRobot(Robot):
         w = self.world
         self.seed = 0 if seed is None else int(seed)
         setup = episode_setup(self.seed, w)
-        home = home_tip_poses(np.random.default_rng([self.seed, 1]))  # the demonstration's own draw
+        extra = [self.repeat] if self.repeat else []
+        home = home_tip_poses(np.random.default_rng([self.seed, 1, *extra]))  # repeat 0: the demo's own draw
         w.reset(setup, home_joint_angles(w, home), gripper_open_m=GRIPPER_OPEN_MAX_M)
         self._servos = {arm: CartesianServo(w, arm, period_s=self.period_s) for arm in ARMS}
         self._servo_actuators = np.concatenate([w.arms[arm].actuators for arm in self._servos])
         self._grip_m = dict.fromkeys(ARMS, GRIPPER_OPEN_MAX_M)
-        self._noise = np.random.default_rng([self.seed, 2])
+        self._noise = np.random.default_rng([self.seed, 2, *extra])
         self._wrench.fill(self._read_wrench(), w.time_ns)
         self._advance(SETTLE_S)
         self.setup = setup

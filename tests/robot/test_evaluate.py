@@ -127,6 +127,10 @@ def test_trials_start_from_the_policys_validation_episodes(home: Path) -> None:
     assert all(s.seed == 1000 + uids.index(s.episode_uid) for s in starts)
     assert len({s.episode_uid for s in starts}) == min(6, len(val))  # without replacement while they last
     assert E.trial_starts(mv, home, "A", 6, seed=0) == starts  # seeded
+    twice = E.trial_starts(mv, home, "A", 2 * len(val), seed=0)
+    for k, start in enumerate(twice):  # a start used again is that start's next repeat (another trial)
+        assert start.repeat == [s.episode_uid for s in twice[:k]].count(start.episode_uid)
+    assert sorted(s.repeat for s in twice) == [0] * len(val) + [1] * len(val)
     assert E.trial_starts(mv, home, "B", 2, seed=0)[0].source == "region"  # no validation episode of B
 
 

@@ -32,6 +32,22 @@ def test_an_episode_starts_as_the_demonstration_with_that_seed(twin) -> None:
         assert np.allclose(twin.world.world_from_tip(arm)[:3, 3], home[arm][:3, 3], atol=2e-3)
 
 
+def test_a_repeated_trial_keeps_the_bottle_and_draws_the_arms_start_and_noise_afresh(twin) -> None:
+    starts = {}
+    for repeat in (0, 1, 0):
+        twin.repeat = repeat
+        twin.begin_episode(11)
+        starts.setdefault(repeat, []).append(
+            (twin.setup, twin.world.world_from_tip("left")[:3, 3].copy(), twin.observe().wrench[-1].copy())
+        )
+    twin.repeat = 0
+    (first, again), (other,) = starts[0], starts[1]
+    assert first[0] == again[0] == other[0]  # the validation episode's bottle pose, cap torque, ...
+    assert np.allclose(first[1], again[1]) and np.array_equal(first[2], again[2])  # repeat 0: as before
+    assert 1e-4 < np.linalg.norm(other[1] - first[1]) < 0.05  # another start of the arm, within the jitter
+    assert not np.array_equal(other[2], first[2])  # other F/T noise
+
+
 def test_the_same_seed_and_commands_give_the_same_episode(twin) -> None:
     runs = []
     for _ in range(2):

@@ -189,3 +189,5 @@ def test_gaze_views_paint_rectangles_and_leave_the_rest_alone():
     with pytest.raises(ValueError):
         GazeViews(side=(0.5, 0.2))
     assert not GazeViews(rects=0, gain=0.0, bias=0.0).enabled and GazeViews().enabled
+    # the subtasks where a robot arm comes next to the gaze target; GraspBottle's MDN trains on plain views
+    assert GazeViews().applies_to("GraspCap") and not GazeViews().applies_to("GraspBottle")

@@ -107,7 +107,8 @@ class GazeViews:
     """What the gaze MDN's training views go through: rectangles of random colour painted over the view
     (`rects` tries per eye, each kept with probability 1/2, sides a random fraction in `side` of the view's),
     after a shift of the whole view by up to `shift` of its side with the gaze target shifted alike, and a
-    per-channel gain within 1 ± `gain` and offset within ± `bias`; on `fraction` of the steps.
+    per-channel gain within 1 ± `gain` and offset within ± `bias`; on `fraction` of the steps; for the
+    gaze MDNs of `subtasks` only.
 
     Why (cpu profile, GraspCap, 120 demonstrations): on the master's validation views the MDN's gaze
     was within 5-8 px (median, at 256²) of the recorded one, but in the twin it sat 17-37 px beside the
@@ -115,7 +116,9 @@ class GazeViews:
     closed the fingers there. Painting the robot's left arm out of a twin view moved the prediction 22 px
     toward the cap: the MDN had learnt where the hands are, not where the cap is, and robot arms are not
     human hands. Shifting alone (which fixes a regression toward the mean position) did not move the twin
-    error; the painted rectangles make the hands an unreliable cue."""
+    error; the painted rectangles make the hands an unreliable cue. GraspBottle's MDN, whose target (the
+    bottle's grasp point) no robot arm comes near before the grasp, was within 1-10 px in the twin without
+    them and 15-32 px with them (the rectangles hide much of its target): it trains on plain views."""
 
     fraction: float = 1.0
     rects: int = 6
@@ -123,6 +126,7 @@ class GazeViews:
     shift: float = 0.0
     gain: float = 0.3
     bias: float = 0.1
+    subtasks: tuple[str, ...] = ("GraspCap", "Rotate")
 
     def __post_init__(self) -> None:
         lo, hi = self.side
@@ -134,6 +138,9 @@ class GazeViews:
     @property
     def enabled(self) -> bool:
         return self.fraction > 0.0 and (self.rects > 0 or self.shift > 0.0 or self.gain + self.bias > 0.0)
+
+    def applies_to(self, subtask: str) -> bool:
+        return self.enabled and subtask in self.subtasks
 
     def apply(self, views, gaze, generator):
         """(B, E, C, H, W) float views in [0, 1] and (B, E, 2) normalised gaze → both, augmented (new

@@ -127,7 +127,9 @@ class Corpus:
                 self.train[s],
                 self.val[s],
                 state_train=NoisyStates(self.train[s], noise, self.seed) if noise.enabled else None,
-                gaze_train=AugmentedGazeViews(self.train[s], views, self.seed) if views.enabled else None,
+                gaze_train=(
+                    AugmentedGazeViews(self.train[s], views, self.seed) if views.applies_to(s) else None
+                ),
             )
             for s in self.train
         }
