@@ -4,7 +4,8 @@ Shards: episodes committed by the real ingest (the transport benchmark's, or mad
 synthetic stations replaying the recorded master episode). The dataset path is trainer.dataset:
 build_corpus decodes every shard once into its cache (M2R_HOME/cache/*.safetensors), a second build reads
 the cache, and the training loop (trainer.loop.train) draws batches from the StepDataset through its
-DataLoader (one gather per tensor and uint8 → float per batch: StepDataset.__getitems__). The baseline is
+DataLoader (one gather per tensor per batch: StepDataset.__getitems__; uint8 → float of the images the
+network reads: trainer.batch.to_model). The baseline is
 the same loop, the same network and initial weights and the same samples, fed from batches already
 collated as float tensors in memory.
 Data wait = the time the DataLoader alone takes to produce the epoch's batches, over the epoch's time.
@@ -40,13 +41,15 @@ def main() -> None:
     report = Report("train_input", "Training input pipeline (cpu profile)")
     report.how = (
         "trainer.loop.train on one network of the `cpu` profile, one epoch over the same samples: fed by "
-        "the trainer.dataset StepDataset built from the shard cache (DataLoader, one gather and uint8→float "
-        "per batch) vs fed by the same batches pre-collated in memory; same initial weights, alternated."
+        "the trainer.dataset StepDataset built from the shard cache (DataLoader, one gather per batch, "
+        "uint8→float of the images the network reads) vs fed by the same batches pre-collated in memory; "
+        "same initial weights, alternated."
     )
     import torch
     from torch.utils.data import DataLoader
     from torch.utils.data._utils.collate import default_collate
 
+    from trainer import batch as K
     from trainer.dataset.build import build_corpus
     from trainer.loop import LoopConfig, collate, train
     from trainer.policy_spec import subtask_spec
@@ -90,8 +93,8 @@ def main() -> None:
         data = torch.utils.data.Subset(ds, [i % len(ds) for i in range(n)])
         g = torch.Generator().manual_seed(0)
         order = torch.randperm(n, generator=g).tolist()
-        batches = [
-            default_collate([data[j] for j in order[i : i + profile.batch_size]])
+        batches = [  # float images already, as trainer.batch.to_model makes them
+            K.to_model(default_collate([data[j] for j in order[i : i + profile.batch_size]]), "cpu")
             for i in range(0, n, profile.batch_size)
         ]
         spec = subtask_spec(subtask)
@@ -158,7 +161,7 @@ def main() -> None:
     for name, r, wait in summary:
         if r < 0.90 or wait >= 0.10:
             report.note(
-                f"{name}: producing a batch from the StepDataset (one gather per tensor, uint8→float) "
+                f"{name}: producing a batch from the StepDataset (one gather per tensor) "
                 f"takes {100 * wait:.0f} % of the step; the network's forward/backward is the rest."
             )
     for name, r, wait in summary:

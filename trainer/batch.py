@@ -5,6 +5,10 @@ synthetic in tests) produce them. B = batch, E = eyes (2: left, right), T = F/T 
 
     global_view  (B, E, 3, G, G) float32 in [0, 1]   the stereo global views (G = profile.global_size)
     fovea        (B, E, 3, F, F) float32 in [0, 1]   the crops around `gaze` (F = profile.fovea_size)
+
+A dataset may hand the images over as stored, uint8 in [0, 255]: `to_model(batch, device, reads)` moves a
+batch to the device and makes the images float in [0, 1] there, only the keys a network `reads` (a
+network's class attribute; all keys when it has none), so no batch pays for an image its network ignores.
     gaze         (B, E, 2) float32                   gaze per eye, normalised image coordinates (below)
     state        (B, 10) float32                     encode10(state7) of the acting arm, normalised
     wrench       (B, T, 12) float32                  F/T window of both arms (WRENCH_CHANNELS), normalised
@@ -39,3 +43,21 @@ WRENCH_CHANNELS = tuple(
     for arm in ("left", "right")
     for axis in ("fx_n", "fy_n", "fz_n", "tx_nm", "ty_nm", "tz_nm")
 )
+
+IMAGES = (GLOBAL_VIEW, FOVEA)
+
+
+def to_model(batch, device, reads=None) -> dict:
+    """The batch as networks take it: on `device`, uint8 images as float32 in [0, 1], only `reads`."""
+    import torch
+
+    keys = batch.keys() if reads is None else [k for k in reads if k in batch]
+    out = {}
+    for k in keys:
+        v = batch[k]
+        if isinstance(v, torch.Tensor):
+            v = v.to(device, non_blocking=True)
+            if k in IMAGES and v.dtype == torch.uint8:
+                v = v.to(torch.float32).div_(255.0)
+        out[k] = v
+    return out

@@ -93,7 +93,7 @@ def score(
     total, n = 0.0, 0
     for lo in range(0, len(order), batch_size):
         rows = order[lo : lo + batch_size]
-        batch = {k: v.to(device) for k, v in _collate([src[i] for i in rows]).items()}
+        batch = K.to_model(_collate([src[i] for i in rows]), device)
         if net.kind in ACTION_KINDS:
             pred = predict_action(net, batch).cpu()
             if inputs is not None:

@@ -39,6 +39,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDa
 from tqdm import tqdm
 
 from services.common.errors import ConfigError, M2RError
+from trainer import batch as K
 from trainer import dist
 from trainer.fsutil import atomic_write_bytes
 
@@ -131,6 +132,7 @@ def train(
         best_state = ckpt.load_best() or best_state
         if env.is_main:
             log.info("%s: resuming after epoch %d from %s", cfg.name, start_epoch, ckpt.dir)
+    reads = getattr(model, "reads", None)  # the batch keys its loss uses (trainer.batch.to_model)
     runner: nn.Module = _LossModule(model)
     if env.distributed:
         runner = DistributedDataParallel(
@@ -142,14 +144,14 @@ def train(
         torch.manual_seed(cfg.seed * 1_000_003 + epoch * 7919 + env.rank)
         row: dict[str, float] = {"epoch": float(epoch + 1)}
         t0 = time.perf_counter()
-        train_metrics = _run_epoch(runner, optimizer, train_data, cfg, env, epoch, train=True)
+        train_metrics = _run_epoch(runner, optimizer, train_data, cfg, env, epoch, train=True, reads=reads)
         elapsed = time.perf_counter() - t0
         row.update({f"train/{k}": v for k, v in train_metrics.items() if k != "samples"})
         row["train_samples"] = train_metrics["samples"]  # over all ranks (DDP pads to equal shards)
         row["samples_per_s"] = train_metrics["samples"] / max(elapsed, 1e-9)
         row["epoch_time_s"] = elapsed
         if val_data is not None:
-            val_metrics = _run_epoch(model, None, val_data, cfg, env, epoch, train=False)
+            val_metrics = _run_epoch(model, None, val_data, cfg, env, epoch, train=False, reads=reads)
             row.update({f"val/{k}": v for k, v in val_metrics.items() if k != "samples"})
         score = row.get("val/loss", row["train/loss"])
         improved = score < best_loss
@@ -196,8 +198,10 @@ def _run_epoch(
     epoch: int,
     *,
     train: bool,
+    reads: Sequence[str] | None = None,
 ) -> dict[str, float]:
-    """Mean loss and metrics over the epoch (weighted by batch size, summed over ranks), plus 'samples'."""
+    """Mean loss and metrics over the epoch (weighted by batch size, summed over ranks), plus 'samples'.
+    `reads`: the batch keys the model uses (trainer.batch.to_model; None: all)."""
     runner.train(train)
     batches, steps = _batches(data, cfg, env, epoch, train)
     sums: dict[str, float] = {}
@@ -207,7 +211,7 @@ def _run_epoch(
     bar = tqdm(batches, total=steps, desc=desc, disable=not (cfg.progress and env.is_main), leave=False)
     with torch.set_grad_enabled(train):
         for step, batch in enumerate(bar):
-            batch = _to_device(batch, env.device)
+            batch = K.to_model(batch, env.device, reads)
             n = _batch_size(batch)
             loss, metrics = runner(batch) if train else runner.loss(batch)
             if not torch.isfinite(loss):
@@ -280,12 +284,6 @@ def collate(batch):
     """A dataset that fetches whole batches (`__getitems__` returning a dict, e.g. trainer.dataset's
     StepDataset) has collated them already; per-item datasets are collated as torch does."""
     return batch if isinstance(batch, Mapping) else default_collate(batch)
-
-
-def _to_device(batch: Batch, device: torch.device) -> dict[str, Any]:
-    return {
-        k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()
-    }
 
 
 def _batch_size(batch: Batch) -> int:

@@ -95,12 +95,14 @@ def test_foveae_are_cut_from_the_sharp_view_and_global_views_are_its_block_means
     ep.gaze[:] = [0.3, -0.2]
     table = episode_steps(ep, "GraspBottle", rate_hz=10.0, window=4)
     ds = StepDataset(table, fit_normalization({"GraspBottle": table}), 4, global_size=4)
-    batch = ds.__getitems__([1, 3])
+    batch = K.to_model(ds.__getitems__([1, 3]), "cpu")
     view = torch.from_numpy(table.frames[table.frame_index[[1, 3]]]).float()  # (2, E, 3, 8, 8)
     assert batch[K.GLOBAL_VIEW].shape == (2, 2, 3, 4, 4) and batch[K.FOVEA].shape == (2, 2, 3, 4, 4)
     assert torch.allclose(batch[K.GLOBAL_VIEW], global_from_view(view, 4).round() / 255, atol=1e-6)
     assert torch.equal(batch[K.FOVEA], foveate(view / 255, batch[K.GAZE], 4))  # at the view's pixels
-    assert torch.equal(batch[K.FOVEA], ds.renormalized(ds.normalization).__getitems__([1, 3])[K.FOVEA])
+    assert torch.equal(
+        batch[K.FOVEA], K.to_model(ds.renormalized(ds.normalization).__getitems__([1, 3]), "cpu")[K.FOVEA]
+    )
 
 
 def test_recorded_shards_make_batches_in_the_contract(recorded_home: Path, tmp_path: Path) -> None:
@@ -113,7 +115,9 @@ def test_recorded_shards_make_batches_in_the_contract(recorded_home: Path, tmp_p
     g, f, t = SMOKE.global_size, SMOKE.fovea_size, SMOKE.wrench_window
     for subtask, ds in corpus.train.items():
         assert len(ds) > 20
-        item = ds[len(ds) // 2]
+        stored = ds[len(ds) // 2]
+        assert stored[K.GLOBAL_VIEW].dtype == stored[K.FOVEA].dtype == torch.uint8  # images as stored
+        item = K.to_model(stored, "cpu")  # what a network gets
         shapes = {k: tuple(v.shape) for k, v in item.items()}
         assert shapes == {
             K.GLOBAL_VIEW: (2, 3, g, g),

@@ -142,3 +142,15 @@ def test_torchrun_ddp_trains_the_smoke_profile_on_two_cpu_processes(tmp_path: Pa
     state = json.loads((out / "checkpoint" / "state.json").read_text())
     assert state["world_size"] == 2 and state["epoch"] == SMOKE.epochs
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint", "result.json"]
+
+
+def test_a_network_gets_float_images_of_only_the_keys_it_reads() -> None:
+    from trainer.networks.local_action import LocalAction
+
+    views = torch.randint(0, 256, (4, 2, 3, 8, 8), dtype=torch.uint8)
+    batch = {K.GLOBAL_VIEW: views, K.FOVEA: views[..., :4, :4], K.ACTION: torch.randn(4, 7)}
+    out = K.to_model(batch, "cpu", LocalAction.reads)
+    assert set(out) == {K.FOVEA, K.ACTION}  # the global view is neither converted nor handed over
+    assert out[K.FOVEA].dtype == torch.float32 and torch.equal(out[K.FOVEA] * 255, batch[K.FOVEA].float())
+    assert torch.equal(out[K.ACTION], batch[K.ACTION])
+    assert set(K.to_model(batch, "cpu")) == set(batch)  # no `reads`: every key

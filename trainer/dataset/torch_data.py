@@ -2,7 +2,8 @@
 
 Images stay uint8 in memory (the global views once per stereo frame, the foveae once per step, cropped
 around the recorded gaze from the table's views, which may be sharper than the global views: the
-profile's view_size) and become float32 in [0, 1] per batch; state, action and wrench are normalised
+profile's view_size) and leave as uint8: trainer.batch.to_model makes float32 in [0, 1] of the ones a
+network reads, on its device; state, action and wrench are normalised
 once at construction with the stats named "<subtask>/state", "<subtask>/action", "<subtask>/wrench".
 """
 
@@ -144,8 +145,8 @@ class StepDataset(Dataset):
 
     def _rows(self, i: int | torch.Tensor) -> dict[str, torch.Tensor]:
         return {
-            K.GLOBAL_VIEW: self.frames[self.frame_index[i]].to(torch.float32).div_(255.0),
-            K.FOVEA: self.fovea[i].to(torch.float32).div_(255.0),
+            K.GLOBAL_VIEW: self.frames[self.frame_index[i]],  # uint8 (trainer.batch.to_model)
+            K.FOVEA: self.fovea[i],
             K.GAZE: self.gaze[i],
             K.STATE: self.state[i],
             K.WRENCH: self.wrench[i],
@@ -224,7 +225,6 @@ class AugmentedGazeViews(Dataset):
 
     def __getitems__(self, indices) -> dict[str, torch.Tensor]:
         batch = self.base.__getitems__(indices)
-        batch[K.GLOBAL_VIEW], batch[K.GAZE] = self.augment.apply(
-            batch[K.GLOBAL_VIEW], batch[K.GAZE], self.generator
-        )
+        views = K.to_model({K.GLOBAL_VIEW: batch[K.GLOBAL_VIEW]}, "cpu")[K.GLOBAL_VIEW]  # float in [0, 1]
+        batch[K.GLOBAL_VIEW], batch[K.GAZE] = self.augment.apply(views, batch[K.GAZE], self.generator)
         return batch

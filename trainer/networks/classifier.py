@@ -29,6 +29,7 @@ class ClassifierConfig:
 
 class Classifier(nn.Module):
     kind = "classifier"
+    reads = (K.FOVEA, K.PHASE)  # the batch keys its loss uses
 
     def __init__(self, config: ClassifierConfig) -> None:
         super().__init__()

@@ -132,6 +132,7 @@ def attention_rollout(maps: list[torch.Tensor], residual_weight: float = 0.5) ->
 
 class ForceNet(nn.Module):
     kind = "force_net"
+    reads = (K.FOVEA, K.WRENCH, K.ACTION)  # the batch keys its loss uses
 
     def __init__(self, config: ForceNetConfig) -> None:
         super().__init__()

@@ -51,6 +51,7 @@ class GazeMDNConfig:
 
 class GazeMDN(nn.Module):
     kind = "gaze_mdn"
+    reads = (K.GLOBAL_VIEW, K.GAZE)  # the batch keys its loss uses
 
     def __init__(self, config: GazeMDNConfig) -> None:
         super().__init__()

@@ -31,6 +31,7 @@ class GlobalActionConfig:
 
 class GlobalAction(nn.Module):
     kind = "global_action"
+    reads = (K.FOVEA, K.STATE, K.GAZE, K.ACTION)  # the batch keys its loss uses
 
     def __init__(self, config: GlobalActionConfig) -> None:
         super().__init__()

@@ -57,6 +57,7 @@ class ResidualBlock(nn.Module):
 
 class LocalAction(nn.Module):
     kind = "local_action"
+    reads = (K.FOVEA, K.ACTION)  # the batch keys its loss uses
 
     def __init__(self, config: LocalActionConfig) -> None:
         super().__init__()

@@ -35,6 +35,7 @@ class NoGazeConfig:
 
 class NoGaze(nn.Module):
     kind = "no_gaze"
+    reads = (K.GLOBAL_VIEW, K.STATE, K.WRENCH, K.ACTION)  # the batch keys its loss uses
 
     def __init__(self, config: NoGazeConfig) -> None:
         super().__init__()
