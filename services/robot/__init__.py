@@ -11,6 +11,7 @@ runtime      the paper's policy structure at 10 Hz over any Robot (reuses traine
 watcher      follows model announcements: fetch, verify, load; swaps only between episodes
 agent        the `m2r robot` process: episodes, RobotStatus ~1 Hz, liveliness token
 evaluate     `m2r eval`: seeded trials in the twin, per-subtask and cumulative success (Wilson 95 %)
+ceiling      `m2r eval --ceiling`: the demonstrator, its replay, its demonstrations through the runtime
 record       rollouts as MCAP shards (the demos' schemas) and a rerun recording
 settings     the `[robot]` config section
 """

@@ -114,7 +114,9 @@ def _run(args: argparse.Namespace) -> int:
     with tqdm(total=len(starts), desc=f"eval {version} bottle {args.bottle}", file=sys.stderr) as bar:
         evaluation = E.evaluate(loaded, config, starts, progress=lambda _t: bar.update())
     if args.ceiling:
-        evaluation.ceiling = E.demonstrator_ceiling(args.bottle, starts, config)
+        from services.robot.ceiling import demonstrator_ceiling
+
+        evaluation.ceiling = demonstrator_ceiling(args.bottle, starts, config)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(evaluation.to_json() + "\n")
     table = evaluation.to_markdown()

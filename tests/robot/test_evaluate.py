@@ -14,6 +14,7 @@ from google.protobuf import json_format
 
 from m2r.v1 import robot_pb2
 from services.ingest.catalog import Catalog, EpisodeRecord
+from services.robot import ceiling as C
 from services.robot import evaluate as E
 from tests.conftest import REPO, m2r_command
 from tests.robot.conftest import smoke_version
@@ -138,15 +139,15 @@ def test_the_oracle_repeats_the_last_regrasp_and_stroke_past_the_demonstrated_ro
     # a wrist turn in yaw, the gripper: closed 0.02 (steps 0-3), open 0.04 (4-5), closed again (6-8)
     grip = [0.02, 0.02, 0.02, 0.02, 0.03, 0.04, 0.03, 0.02, 0.02]
     seq = [np.array([0.4, 0.1, 0.2, 0.0, 0.0, 0.1 * i, g]) for i, g in enumerate(grip)]
-    assert E.DemonstrationOracle.last_cycle_start(seq) == 3  # the period in which the fingers start opening
-    oracle = E.DemonstrationOracle({"Rotate": seq})
+    assert C.DemonstrationOracle.last_cycle_start(seq) == 3  # the period in which the fingers start opening
+    oracle = C.DemonstrationOracle({"Rotate": seq})
     targets = []
     state = seq[0]
     for _ in range(14):
         state = state + oracle.act("Rotate", None, state).action7
         targets.append(round(float(state[5]) * 10))
     assert targets == [1, 2, 3, 4, 5, 6, 7, 8, 3, 4, 5, 6, 7, 8]  # never back to Rotate's first step
-    assert E.DemonstrationOracle.last_cycle_start(seq[:4]) == 0  # no regrasp: the whole sequence
+    assert C.DemonstrationOracle.last_cycle_start(seq[:4]) == 0  # no regrasp: the whole sequence
 
 
 def test_the_table_shows_the_ceiling_rows_next_to_the_papers() -> None:
@@ -176,7 +177,7 @@ def test_the_table_shows_the_ceiling_rows_next_to_the_papers() -> None:
 def test_the_demonstrations_through_this_runtime_grasp_bottle_and_cap() -> None:
     """The subtask rule, the clamps and the twin executing the scripted demonstrator's own trajectories."""
     starts = E.trial_starts(None, Path("/nonexistent"), "A", 4, 0)
-    ceiling = E.demonstrator_ceiling("A", starts)
+    ceiling = C.demonstrator_ceiling("A", starts)
     assert ceiling["master"]["Rotate"] == 1.0 and ceiling["twin_replay"]["Rotate"] == 1.0
     assert ceiling["runtime"]["GraspBottle"] == 1.0 and ceiling["runtime"]["GraspCap"] >= 0.75
 
