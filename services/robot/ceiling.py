@@ -3,20 +3,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from services.robot.evaluate import SUBTASKS, EvalConfig, TrialStart, run_trial
 from services.robot.runtime import LoadedPolicy, PolicyRuntime
+from trainer.policy import Action
 
-
-@dataclass
-class _OracleAction:
-    action7: np.ndarray
-    route: str = "oracle"
-    gaze: np.ndarray | None = None
-    p_local: float | None = None
+ORACLE = "oracle"  # the route its actions report
 
 
 class DemonstrationOracle:
@@ -34,7 +27,7 @@ class DemonstrationOracle:
         self.sequences = sequences
         self.steps: dict[str, int] = {}
 
-    def act(self, subtask, global_view, state7, wrench=None) -> _OracleAction:
+    def act(self, subtask, view, state7, wrench=None) -> Action:
         from services.kinematics.state import action7
 
         k = self.steps.get(subtask, 0)
@@ -42,8 +35,8 @@ class DemonstrationOracle:
         seq = self.sequences.get(subtask) or [np.asarray(state7)]
         if subtask == "Rotate" and k + 1 >= len(seq):  # strokes on until the cap is open, as the demonstrator
             c0 = self.last_cycle_start(seq)
-            return _OracleAction(action7(state7, seq[c0 + (k + 1 - len(seq)) % (len(seq) - c0)]))
-        return _OracleAction(action7(state7, seq[min(k + 1, len(seq) - 1)]))
+            return Action(action7(state7, seq[c0 + (k + 1 - len(seq)) % (len(seq) - c0)]), ORACLE, None, None)
+        return Action(action7(state7, seq[min(k + 1, len(seq) - 1)]), ORACLE, None, None)
 
     @classmethod
     def last_cycle_start(cls, seq: list[np.ndarray]) -> int:
