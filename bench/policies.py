@@ -65,5 +65,5 @@ def inputs(profile_name: str, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     view = torch.rand(2, 3, p.view_size, p.view_size, generator=g)
     state7 = np.array([0.45, -0.1, 0.3, 3.1, 0.05, 0.2, 0.06])
-    wrench = np.random.default_rng(seed).normal(size=(p.wrench_window, 12))
+    wrench = np.random.default_rng(seed).normal(size=(p.wrench_rows, 12))
     return view, state7, wrench

@@ -64,7 +64,7 @@ def bench_route(robot, loaded, subtask: str, steps: int, warmup: int, threshold:
     import trainer.policy as tp
     from services.kinematics.state import apply_action7
     from services.robot.robot import Command
-    from services.robot.runtime import view_tensor
+    from services.robot.runtime import WrenchInput, view_tensor
 
     saved = tp.LOCAL_THRESHOLD
     if threshold is not None:
@@ -73,13 +73,14 @@ def bench_route(robot, loaded, subtask: str, steps: int, warmup: int, threshold:
     infer, step, render, routes = [], [], [], set()
     try:
         robot.begin_episode(0)
+        wrench_input = WrenchInput.for_policy(loaded, robot.observation_spec, robot.period_s)
         for i in range(warmup + steps):
             t_r = time.perf_counter_ns()
             obs = robot.observe()
             t0 = time.perf_counter_ns()
             views = view_tensor(obs, loaded.view_size)
             t1 = time.perf_counter_ns()
-            action = loaded.policy.act(subtask, views, obs.state7[arm], obs.wrench[-loaded.wrench_window :])
+            action = loaded.policy.act(subtask, views, obs.state7[arm], wrench_input(obs.wrench))
             t2 = time.perf_counter_ns()
             target = apply_action7(obs.state7[arm], np.clip(action.action7, -0.01, 0.01))
             t3 = time.perf_counter_ns()

@@ -52,6 +52,7 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
             "view_size": profile.view_size,
         },
         "wrench_window": profile.wrench_window,
+        "wrench_history": profile.wrench_history,
         "profile": profile.name,
     }
 

@@ -50,7 +50,7 @@ class Profile:
     classifier_channels: tuple[int, ...]
     local_channels: int
     mlp_hidden: int
-    wrench_window: int  # F/T samples per window
+    wrench_window: int  # raw F/T samples per window
     transformer_d_model: int
     transformer_heads: int
     transformer_layers: int
@@ -62,6 +62,9 @@ class Profile:
     idle: IdleSteps = field(default_factory=IdleSteps)
     state_noise: StateNoise = field(default_factory=StateNoise)
     gaze_views: GazeViews = field(default_factory=GazeViews)  # the gaze MDN's training views
+    # ours: mean F/T of each of the last N control periods before the raw window (trainer.dataset.steps),
+    # so the force net can tell a stroke's start from its end and a regrasp from a stroke
+    wrench_history: int = 0
 
     def __post_init__(self) -> None:
         if self.view_size % self.global_size or not self.fovea_size <= self.view_size:
@@ -109,9 +112,14 @@ class Profile:
             )
         raise ConfigError(f"unknown network kind {kind!r}")
 
+    @property
+    def wrench_rows(self) -> int:
+        """Rows of the F/T input: the history's, then the raw window's."""
+        return self.wrench_history + self.wrench_window
+
     def transformer_config(self) -> WrenchTransformerConfig:
         return WrenchTransformerConfig(
-            window=self.wrench_window,
+            window=self.wrench_rows,
             d_model=self.transformer_d_model,
             heads=self.transformer_heads,
             layers=self.transformer_layers,
@@ -157,6 +165,7 @@ PROFILES: dict[str, Profile] = {
         local_channels=16,
         mlp_hidden=200,
         wrench_window=16,
+        wrench_history=16,  # 1.6 s; Rotate from the hand-over 5/18 → 9/18 (README, `m2r eval --from`)
         transformer_d_model=32,
         transformer_heads=4,
         transformer_layers=2,
@@ -178,6 +187,7 @@ PROFILES: dict[str, Profile] = {
         local_channels=4,
         mlp_hidden=32,
         wrench_window=8,
+        wrench_history=2,
         transformer_d_model=16,
         transformer_heads=2,
         transformer_layers=1,

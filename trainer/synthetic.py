@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     env = dist.init()
     try:
         sizes = dict(
-            global_size=profile.global_size, fovea_size=profile.fovea_size, window=profile.wrench_window
+            global_size=profile.global_size, fovea_size=profile.fovea_size, window=profile.wrench_rows
         )
         n_val = max(1, args.samples // 10)
         data = SyntheticSteps(args.samples, target=args.network, seed=args.seed, **sizes)

@@ -1,5 +1,6 @@
 """The scripted demonstrator's ceiling: what imitation could reach at best from an evaluation's starts
-(`m2r eval --ceiling`), and the oracle that replays a demonstration through the robot's runtime."""
+(`m2r eval --ceiling`), the oracle that replays a demonstration through the robot's runtime, and the
+hand-over from that oracle to a learned policy (`m2r eval --from SUBTASK`)."""
 
 from __future__ import annotations
 
@@ -50,6 +51,53 @@ class DemonstrationOracle:
         return int(first)
 
 
+class Handoff:
+    """The demonstration oracle before subtask `first`, the learned policy from it on: how `m2r eval --from`
+    scores one subtask's networks on their own, starting from the states the demonstration leaves the
+    robot in (a whole-task trial reaches Rotate only as often as GraspBottle and GraspCap both succeed)."""
+
+    def __init__(self, oracle: DemonstrationOracle, policy, first: str) -> None:
+        self.oracle, self.policy, self.first = oracle, policy, SUBTASKS.index(first)
+
+    def act(self, subtask, view, state7, wrench=None) -> Action:
+        if SUBTASKS.index(subtask) < self.first:
+            return self.oracle.act(subtask, view, state7, wrench)
+        return self.policy.act(subtask, view, state7, wrench)
+
+
+class DemonstrationSource:
+    """The scripted demonstrator's demonstration of any trial seed on a master rig, and the calibrated
+    acting-arm states an oracle follows (the calibration fitted once, as a station's would be)."""
+
+    def __init__(self, bottle: str, period_s: float, calibration_waypoints: int = 40) -> None:
+        from services.sim.rig import RigConfig, SimRig
+
+        self.period_s = period_s
+        self.rig = SimRig(RigConfig(bottle=bottle, render=False))
+        self.calibration_waypoints = calibration_waypoints
+        self.calibration = None
+
+    def __enter__(self) -> DemonstrationSource:
+        from services.sim.calibration_session import calibrate
+
+        self.rig.__enter__()
+        self.calibration = calibrate(self.rig, self.calibration_waypoints, seed=0).calibration
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.rig.__exit__(*exc)
+
+    def record(self, seed: int):
+        """The demonstration of `seed` (services.sim.recording.Recording)."""
+        from services.sim.recording import record
+
+        return record(self.rig.episode(seed), seed)
+
+    def oracle(self, recording) -> DemonstrationOracle:
+        robot = self.rig.config.robot
+        return DemonstrationOracle(demonstration_sequences(recording, self.calibration, robot, self.period_s))
+
+
 def demonstration_sequences(
     recording, calibration, robot: str, period_s: float
 ) -> dict[str, list[np.ndarray]]:
@@ -90,25 +138,20 @@ def demonstrator_ceiling(
                   rate: the safety clamps, the IK, the subtask rule (no networks)
     """
     from services.robot.twin import TwinRobot
-    from services.sim.calibration_session import calibrate
-    from services.sim.recording import record
     from services.sim.replay import TwinReplayer
-    from services.sim.rig import RigConfig, SimRig
 
     config = config or EvalConfig(bottle=bottle)
     rows: dict[str, list[dict[str, bool]]] = {"master": [], "twin_replay": [], "runtime": []}
     with (
-        SimRig(RigConfig(bottle=bottle, render=False)) as rig,
+        DemonstrationSource(bottle, 1.0 / config.control_hz, calibration_waypoints) as demos,
         TwinRobot(bottle, control_hz=config.control_hz, limits=config.limits, render=False) as robot,
     ):
-        cal = calibrate(rig, calibration_waypoints, seed=0)
-        twin = TwinReplayer(bottle, cal.calibration, rig.config.robot)
+        twin = TwinReplayer(bottle, demos.calibration, demos.rig.config.robot)
         for i, start in enumerate(starts):
-            recording = record(rig.episode(start.seed), start.seed)
+            recording = demos.record(start.seed)
             rows["master"].append(recording.outcome.cumulative())
             rows["twin_replay"].append(twin.replay(recording).cumulative())
-            sequences = demonstration_sequences(recording, cal.calibration, rig.config.robot, robot.period_s)
-            oracle = LoadedPolicy("oracle", DemonstrationOracle(sequences), 32, 1, "none", "oracle", {})
+            oracle = LoadedPolicy("oracle", demos.oracle(recording), 32, 1, "none", "oracle", {})
             runtime = PolicyRuntime(robot, oracle, rule=config.rule, control_hz=config.control_hz)
             rows["runtime"].append(run_trial(i, start, robot, runtime)[0].cumulative)
     n = max(1, len(starts))

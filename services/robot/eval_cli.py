@@ -9,6 +9,9 @@ with (it is recorded in the result). --record DIR writes every trial as an MCAP 
 schemas) and DIR/rollouts.rrd. --ceiling adds the scripted demonstrator's rows for the same starts.
 --until SUBTASK ends every trial when that subtask ends and scores only up to it: how one subtask's
 networks (`m2r train --subtask GraspBottle`) are tried in closed loop before a whole policy is trained.
+--from SUBTASK hands over to the policy at that subtask (each trial's demonstration drives the robot
+before it) and scores from it: `--from Rotate` tries a Rotate-only version on every trial, not only on
+those where the learned GraspBottle and GraspCap succeeded.
 Exit status: 0 done; 1 the version does not verify; 2 bad usage, or no such policy or version.
 """
 
@@ -50,6 +53,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="end each trial when this subtask ends and score only up to it (e.g. a version trained with "
         "`m2r train --subtask GraspBottle`); default: the whole task",
     )
+    parser.add_argument(
+        "--from",
+        dest="handoff",
+        choices=SUBTASK_NAMES,
+        default=SUBTASK_NAMES[0],
+        help="the policy acts from this subtask on; before it each trial's demonstration drives the robot "
+        "through the same runtime, and success counts from it (scores one subtask's networks on their "
+        "own, e.g. a version trained with `m2r train --subtask Rotate`)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
     policy = _policy_name(root, args.policy_name)
     version = aliases.resolve(root, policy, args.policy)
     mv = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
-    config_subtasks = E.EvalConfig(until=args.until).subtasks
+    config_subtasks = E.EvalConfig(until=args.until, handoff=args.handoff).subtasks
     loaded = LoadedPolicy.from_model_version(mv, subtasks=config_subtasks)
     if args.ablation is not None and args.ablation != loaded.ablation:
         trained = f"{policy}/{version} was trained with ablation {loaded.ablation!r}"
@@ -109,6 +121,7 @@ def _run(args: argparse.Namespace) -> int:
         limits=settings.safety.limits(),
         record_dir=args.record,
         until=args.until,
+        handoff=args.handoff,
     )
     starts = E.trial_starts(mv, home, args.bottle, args.trials, args.seed)
     with tqdm(total=len(starts), desc=f"eval {version} bottle {args.bottle}", file=sys.stderr) as bar:

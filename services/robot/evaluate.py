@@ -19,6 +19,11 @@ Each trial: the twin from that start, the runtime (services.robot.runtime) at 10
 judge each subtask the moment the robot moves on from it (a subtask never reached fails as "not
 reached"). Success is cumulative, as in the paper: a subtask succeeds in a trial only if it and every
 earlier one did. The cumulative success of the last subtask carries a 95 % Wilson score interval.
+
+Per subtask (`handoff`, `m2r eval --from Rotate`): the subtasks before the hand-over are driven by the
+demonstration of the trial's seed through the same runtime (services.robot.ceiling.Handoff), the learned
+policy takes over at the hand-over subtask, and only the subtasks from it on are scored, cumulatively from
+it; a trial whose demonstration part failed (the runtime ceiling: ~8 %) is left out and counted.
 """
 
 from __future__ import annotations
@@ -133,11 +138,18 @@ class EvalConfig:
     limits: object = None  # services.robot.safety.SafetyLimits (None: the defaults)
     record_dir: Path | None = None
     until: str = SUBTASKS[-1]  # trials end when this subtask ends; later ones are not scored
+    handoff: str = SUBTASKS[0]  # the learned policy acts from this subtask on; the demonstration before
+
+    def __post_init__(self) -> None:
+        from services.common.errors import ConfigError
+
+        if SUBTASKS.index(self.handoff) > SUBTASKS.index(self.until):
+            raise ConfigError(f"the hand-over subtask {self.handoff} comes after {self.until}")
 
     @property
     def subtasks(self) -> tuple[str, ...]:
-        """The subtasks scored: the task's, up to `until`."""
-        return SUBTASKS[: SUBTASKS.index(self.until) + 1]
+        """The subtasks scored: the task's, from `handoff` up to `until`."""
+        return SUBTASKS[SUBTASKS.index(self.handoff) : SUBTASKS.index(self.until) + 1]
 
 
 @dataclass
@@ -157,6 +169,7 @@ class TrialResult:
     max_tilt_deg: float
     interventions: dict[str, int]
     repeat: int = 0  # TrialStart.repeat
+    handed_over: bool = True  # every subtask before the hand-over succeeded (always, without one)
 
 
 @dataclass
@@ -167,6 +180,8 @@ class Evaluation:
     profile: str
     starts_source: str
     ceiling: dict | None = None
+    handoff: str = SUBTASKS[0]
+    not_handed_over: int = 0  # trials left out: the demonstration failed before the hand-over
 
     def to_dict(self) -> dict:
         from google.protobuf import json_format
@@ -179,6 +194,7 @@ class Evaluation:
         out["profile"] = self.profile
         out["initial_poses"] = self.starts_source
         out["trial_results"] = [asdict(t) for t in self.trials]
+        out["handoff"], out["not_handed_over"] = self.handoff, self.not_handed_over
         if self.ceiling is not None:
             out["ceiling"] = self.ceiling
         return out
@@ -220,7 +236,12 @@ def run_trial(
         monitor.end(result.reached)  # stopped mid-subtask (max steps): judged as it stands
     robot.on_tick = []
     o = monitor.outcome
-    cumulative = o.cumulative()
+    before_scored = SUBTASKS[: SUBTASKS.index(subtasks[0])]  # driven by the demonstration, if any
+    handed_over = all(o.success[s] for s in before_scored)
+    cumulative, ok = dict(o.success), True
+    for s in SUBTASKS[len(before_scored) :]:  # cumulative from the first scored subtask
+        ok = ok and o.success[s]
+        cumulative[s] = ok
     reasons = dict(o.reason)
     for s in timed_out:
         if not o.success[s]:
@@ -246,6 +267,7 @@ def run_trial(
         max_tilt_deg=math.degrees(o.max_tilt_rad),
         interventions={k: v - before.get(k, 0) for k, v in after.items() if v - before.get(k, 0)},
         repeat=start.repeat,
+        handed_over=handed_over,
     ), result
 
 
@@ -266,11 +288,19 @@ def evaluate(
     trials: list[TrialResult] = []
     inference, steps = [], []
     try:
-        with TwinRobot(config.bottle, control_hz=config.control_hz, limits=config.limits) as robot:
+        with (
+            TwinRobot(config.bottle, control_hz=config.control_hz, limits=config.limits) as robot,
+            _demonstrations(config) as demos,
+        ):
             runtime = PolicyRuntime(
                 robot, loaded, rule=config.rule, control_hz=config.control_hz, last_subtask=config.until
             )
             for i, start in enumerate(starts):
+                if demos is not None:
+                    from services.robot.ceiling import Handoff
+
+                    oracle = demos.oracle(demos.record(start.seed))
+                    runtime.policy = replace(loaded, policy=Handoff(oracle, loaded.policy, config.handoff))
                 trial, run = run_trial(i, start, robot, runtime, writer, config.subtasks)
                 trials.append(trial)
                 inference.extend(run.inference_ms)
@@ -287,15 +317,29 @@ def evaluate(
         if sources["validation"]
         else "seeded draws from the bottle region of services/sim/layout.py"
     )
+    scored = [t for t in trials if t.handed_over]
     return Evaluation(
         result=summarize(
-            loaded.version, config.bottle, loaded.ablation, config.seed, trials, inference, config.subtasks
+            loaded.version, config.bottle, loaded.ablation, config.seed, scored, inference, config.subtasks
         ),
         trials=trials,
         step_ms=steps,
         profile=loaded.profile,
         starts_source=how,
+        handoff=config.handoff,
+        not_handed_over=len(trials) - len(scored),
     )
+
+
+def _demonstrations(config: EvalConfig):
+    """A DemonstrationSource when the evaluation hands over past the first subtask, else nothing."""
+    import contextlib
+
+    if config.handoff == SUBTASKS[0]:
+        return contextlib.nullcontext()
+    from services.robot.ceiling import DemonstrationSource
+
+    return DemonstrationSource(config.bottle, 1.0 / config.control_hz)
 
 
 def summarize(
@@ -340,14 +384,26 @@ def _pct(x: float) -> str:
 def markdown_table(ev: Evaluation) -> str:
     r = ev.result
     n = r.trials
-    cum = {SUBTASKS[i]: (s.successes / n if n else 0.0) for i, s in enumerate(r.subtasks)}
-    scored = list(cum)  # the task's subtasks up to where the trials ended (EvalConfig.until)
+    names = {v: k for k, v in SUBTASK_ENUM.items()}
+    cum = {names[s.subtask]: (s.successes / n if n else 0.0) for s in r.subtasks}
+    scored = list(cum)  # the task's subtasks from the hand-over up to where the trials ended
     ablation = r.ablation or "DA-force (full model)"
     lines = [
         f"## Evaluation of {r.policy_version} on bottle {r.bottle} ({ablation}), {n} trials, seed {r.seed}",
         "",
         "Cumulative success rate per subtask (a subtask counts only if it and every earlier one succeeded).",
         "",
+    ]
+    if ev.handoff != SUBTASKS[0]:
+        lines += [
+            f"From {ev.handoff} on: the subtasks before it were driven by each trial's demonstration through "
+            f"this runtime, and success is cumulative from {ev.handoff}; {ev.not_handed_over} trial(s) left "
+            "out because the demonstration failed before the hand-over. The ceiling and paper rows are "
+            "the whole task's.",
+            "",
+        ]
+    first = SUBTASKS.index(scored[0]) if scored else 0
+    lines += [
         "| Bottle index | " + " | ".join(scored) + " |",
         "|---" * (len(scored) + 1) + "|",
         f"| {r.bottle} — {r.policy_version}, {n} trials | " + " | ".join(_pct(cum[s]) for s in scored) + " |",
@@ -368,7 +424,7 @@ def markdown_table(ev: Evaluation) -> str:
         paper = PAPER_CUMULATIVE[r.bottle]
         lines.append(
             f"| {r.bottle} — paper, DA-force, {PAPER_TRIALS} trials | "
-            + " | ".join(_pct(p) for p in paper[: len(scored)])
+            + " | ".join(_pct(p) for p in paper[first : first + len(scored)])
             + " |"
         )
     step50, step99 = percentiles_ms(ev.step_ms)

@@ -8,10 +8,10 @@ One control step, in order:
                  max_observation_age_s → hold ("stale_observation")
     views        each eye JPEG-encoded and decoded to the version's global size exactly as the training
                  data was (master agent: JPEG q90; trainer.dataset.episode.decode_view), as floats in [0, 1]
-    inference    trainer.policy.Policy.act(subtask, views, state7 of the acting arm, F/T window): per the
-                 version's routing, gaze MDN → fovea crops → GraspBottle: global net; GraspCap: the
-                 classifier picks the global or local net each step; Rotate: the force net on the F/T
-                 window (ablations route otherwise, see trainer.policy_spec)
+    inference    trainer.policy.Policy.act(subtask, views, state7 of the acting arm, F/T rows of
+                 WrenchInput): per the version's routing, gaze MDN → fovea crops → GraspBottle: global
+                 net; GraspCap: the classifier picks the global or local net each step; Rotate: the force
+                 net on the F/T rows (ablations route otherwise, see trainer.policy_spec)
     command      target = state7 + Δ (services.kinematics.state.apply_action7) for the acting arm, the other
                  arm holds; a NaN/inf or wrong-shape Δ → hold ("invalid_action"); a step whose inference
                  outlasted stall_periods control periods on the robot's clock → hold ("stalled_policy");
@@ -56,6 +56,7 @@ class LoadedPolicy:
     profile: str
     arms: dict[str, str]  # subtask → acting arm
     model_version: object = field(repr=False, default=None)  # trainer.registry.store.ModelVersion
+    wrench_history: int = 0  # control periods of mean F/T before the raw window (trainer.profiles)
 
     @classmethod
     def from_model_version(
@@ -81,6 +82,7 @@ class LoadedPolicy:
             profile=str(config.get("profile", mv.provenance.profile)),
             arms={s: spec.get("arm", ACTING_ARM[s]) for s, spec in policy.subtasks.items()},
             model_version=mv,
+            wrench_history=int(config.get("wrench_history", 0)),
         )
 
 
@@ -110,6 +112,47 @@ class EpisodeResult:
     step_ms: list[float]
     holds: dict[str, int]
     overruns: int
+
+
+class WrenchInput:
+    """The F/T rows a version reads, built from observations as its training data was
+    (trainer.dataset.steps): the mean wrench of each of the last `history` control periods, oldest first
+    (before an episode's first step: its first period), then the last `window` raw samples (0: all the
+    observation holds). One per episode: `reset` when it begins."""
+
+    def __init__(self, window: int, history: int, period_rows: int) -> None:
+        self.window, self.history, self.period_rows = window, history, max(1, period_rows)
+        self._past: deque[np.ndarray] = deque(maxlen=max(1, history))
+
+    @classmethod
+    def for_policy(cls, policy: LoadedPolicy, spec, period_s: float) -> WrenchInput:
+        """For `policy` on a robot with observation spec `spec`; ConfigError when the robot keeps fewer
+        F/T rows than one control period or the raw window needs."""
+        from services.common.errors import ConfigError
+
+        period_rows = round(spec.wrench_rate_hz * period_s)
+        need = max(policy.wrench_window, period_rows if policy.wrench_history else 0)
+        if need > spec.wrench_window:
+            raise ConfigError(
+                f"version {policy.version} reads {need} F/T samples per step; the robot keeps "
+                f"{spec.wrench_window} (wrench_window)"
+            )
+        return cls(policy.wrench_window, policy.wrench_history, period_rows)
+
+    def reset(self) -> None:
+        self._past.clear()
+
+    def __call__(self, wrench: np.ndarray) -> np.ndarray:
+        """(rows, 12) newest last → (history + window, 12)."""
+        raw = wrench[-self.window :] if self.window else wrench
+        if not self.history:
+            return raw
+        mean = wrench[-self.period_rows :].mean(axis=0)
+        if not self._past:
+            self._past.extend([mean] * self.history)
+        else:
+            self._past.append(mean)
+        return np.concatenate([np.stack(self._past), raw])
 
 
 def view_tensor(obs: Observation, size: int, quality: int = JPEG_QUALITY):
@@ -191,6 +234,7 @@ class PolicyRuntime:
         outcome = "done"
         self.mode, self.subtask = "running", tracker.subtask
         next_ns = time.monotonic_ns()
+        wrench_input = WrenchInput.for_policy(policy, robot.observation_spec, self.period_s)
         obs = robot.observe()
         step = 0
         while True:
@@ -232,7 +276,7 @@ class PolicyRuntime:
             else:
                 arm = policy.arms.get(subtask, ACTING_ARM[subtask])
                 views = view_tensor(obs, policy.view_size)
-                window = obs.wrench[-policy.wrench_window :] if policy.wrench_window else obs.wrench
+                window = wrench_input(obs.wrench)
                 t1 = time.perf_counter_ns()
                 action = policy.policy.act(subtask, views, obs.state7[arm], window)
                 infer_ms = (time.perf_counter_ns() - t1) / 1e6

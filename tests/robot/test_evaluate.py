@@ -204,3 +204,41 @@ def test_a_one_subtask_version_is_scored_until_that_subtask_ends(home: Path, tmp
         "| Bottle index | GraspBottle |\n|---|---|" in table
         and "paper, DA-force, 18 trials | 100.0 % |" in table
     )
+
+
+def test_from_rotate_the_demonstration_hands_over_to_the_policy_and_only_rotate_is_scored(
+    loaded_smoke, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`m2r eval --from Rotate`: the trial's demonstration drives GraspBottle and GraspCap through the
+    runtime (the oracle's route), the untrained Rotate policy acts from the hand-over, and the result
+    scores Rotate alone, cumulatively from it."""
+    import dataclasses
+
+    from services.common.errors import ConfigError
+
+    rule = E.TransitionRule()
+    rule = dataclasses.replace(rule, budget_s={**rule.budget_s, "Rotate": 1.0})
+    config = E.EvalConfig(bottle="A", rule=rule, handoff="Rotate")
+    assert config.subtasks == ("Rotate",)
+    routes: dict[str, set[str]] = {}
+    original = C.Handoff.act
+
+    def act(self, subtask, *args):
+        action = original(self, subtask, *args)
+        routes.setdefault(subtask, set()).add(action.route)
+        return action
+
+    monkeypatch.setattr(C.Handoff, "act", act)
+    ev = E.evaluate(loaded_smoke, config, E.trial_starts(None, Path("/nonexistent"), "A", 1, 0))
+    assert routes["GraspBottle"] == {C.ORACLE} and routes["GraspCap"] == {C.ORACLE}
+    assert C.ORACLE not in routes["Rotate"]  # the learned policy's own routes from the hand-over
+    trial = ev.trials[0]
+    assert trial.handed_over and [t["ended"] for t in trial.transitions][:2] == ["GraspBottle", "GraspCap"]
+    assert [s.subtask for s in ev.result.subtasks] == [E.SUBTASK_ENUM["Rotate"]]
+    assert ev.result.trials == 1 and ev.not_handed_over == 0
+    assert trial.failure.startswith("Rotate:")  # an untrained net does not open the cap in 1 s
+    table = ev.to_markdown()
+    assert "From Rotate on" in table and "| Bottle index | Rotate |" in table
+    assert "paper, DA-force, 18 trials | 83.3 % |" in table
+    with pytest.raises(ConfigError, match="comes after"):
+        E.EvalConfig(handoff="Rotate", until="GraspCap")

@@ -216,11 +216,12 @@ def test_every_ablation_runs_its_own_route(tmp_path, ablation: str, routes: dict
     assert loaded.ablation == ablation
     robot = KinematicRobot()
     with robot:
+        from services.robot.runtime import WrenchInput, view_tensor
+
+        wrench_input = WrenchInput.for_policy(loaded, robot.observation_spec, 0.1)
         for subtask, expected in routes.items():
             obs = robot.observe()
-            from services.robot.runtime import view_tensor
-
             views = view_tensor(obs, loaded.view_size)
             arm = loaded.arms[subtask]
-            action = loaded.policy.act(subtask, views, obs.state7[arm], obs.wrench[-loaded.wrench_window :])
+            action = loaded.policy.act(subtask, views, obs.state7[arm], wrench_input(obs.wrench))
             assert action.route in expected and action.action7.shape == (7,)

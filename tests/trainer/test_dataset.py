@@ -89,6 +89,31 @@ def test_the_f_t_window_is_padded_at_the_episode_start_and_stale_streams_drop_st
     assert episode_steps(synthetic_streams(), "Rotate", rate_hz=10, window=4) is None  # no such span
 
 
+def test_the_f_t_history_holds_the_mean_of_each_past_control_period_before_the_raw_window() -> None:
+    table = episode_steps(synthetic_streams(), "GraspBottle", rate_hz=10.0, window=4, history=3)
+    assert table.wrench.shape == (7, 7, 12)
+    # step 0 at 250 ms; periods (-50, 50], (50, 150], (150, 250] ms hold samples 0-25, 26-75, 76-125
+    assert table.wrench[0, :, 0].tolist() == [12.5, 50.5, 100.5, 122, 123, 124, 125]
+    assert table.wrench[1, :3, 0].tolist() == [50.5, 100.5, 150.5]  # one period later, shifted by one
+
+
+def test_the_runtime_builds_the_f_t_rows_the_training_data_has() -> None:
+    """services.robot.runtime.WrenchInput from 64-row observation rings every 100 ms, against the steps'
+    history + window, once the runtime has seen a whole history of periods."""
+    from services.robot.runtime import WrenchInput
+
+    ep = synthetic_streams()
+    ep.wrench = np.random.default_rng(1).normal(size=ep.wrench.shape).astype(np.float32)
+    table = episode_steps(ep, "GraspCap", rate_hz=10.0, window=4, history=3)
+    rows = WrenchInput(window=4, history=3, period_rows=50)
+    seen = {}
+    for t_ms in range(300, 2000, 100):  # the runtime's steps, 7 periods before GraspCap's first
+        newest = int(np.searchsorted(ep.wrench_t_ns, t_ms * MS, side="right"))
+        seen[t_ms] = rows(ep.wrench[max(0, newest - 64) : newest])
+    for k, t in enumerate(table.t_ns):
+        assert np.allclose(table.wrench[k], seen[int(t // MS)], atol=1e-5), k
+
+
 def test_foveae_are_cut_from_the_sharp_view_and_global_views_are_its_block_means() -> None:
     ep = synthetic_streams()
     ep.frames = np.random.default_rng(0).integers(0, 256, ep.frames.shape, dtype=np.uint8)  # 8² views
@@ -112,7 +137,7 @@ def test_recorded_shards_make_batches_in_the_contract(recorded_home: Path, tmp_p
     assert set(corpus.episodes) == set(records)
     assert set(corpus.train_uids) | set(corpus.val_uids) == set(records)
     assert not set(corpus.train_uids) & set(corpus.val_uids) and corpus.val_uids
-    g, f, t = SMOKE.global_size, SMOKE.fovea_size, SMOKE.wrench_window
+    g, f, t = SMOKE.global_size, SMOKE.fovea_size, SMOKE.wrench_rows
     for subtask, ds in corpus.train.items():
         assert len(ds) > 20
         stored = ds[len(ds) // 2]

@@ -21,7 +21,7 @@ from trainer.profiles import get_profile
 from trainer.synthetic import SyntheticSteps
 
 SMOKE = get_profile("smoke")
-SIZES = dict(global_size=SMOKE.global_size, fovea_size=SMOKE.fovea_size, window=SMOKE.wrench_window)
+SIZES = dict(global_size=SMOKE.global_size, fovea_size=SMOKE.fovea_size, window=SMOKE.wrench_rows)
 
 
 def smoke_net(kind: str = "global_action") -> nn.Module:

@@ -46,7 +46,7 @@ def test_every_network_loss_is_finite_and_reaches_every_parameter(kind: str) -> 
     p = get_profile("smoke")
     torch.manual_seed(0)
     net = build_network(kind, p.network_config(kind, with_wrench=True))
-    loss, metrics = net.loss(fake_batch(p.global_size, p.fovea_size, p.wrench_window))
+    loss, metrics = net.loss(fake_batch(p.global_size, p.fovea_size, p.wrench_rows))
     assert loss.shape == () and torch.isfinite(loss)
     assert metrics and all(torch.isfinite(torch.as_tensor(v)) for v in metrics.values())
     loss.backward()
@@ -63,7 +63,7 @@ def test_every_network_rebuilds_from_its_json_record(kind: str) -> None:
     record = json.loads(json.dumps(network_record(net)))
     twin = build_network(record["kind"], record["config"]).eval()
     twin.load_state_dict(net.state_dict())
-    batch = fake_batch(p.global_size, p.fovea_size, p.wrench_window)
+    batch = fake_batch(p.global_size, p.fovea_size, p.wrench_rows)
     assert twin.config == net.config
     assert torch.equal(net.loss(batch)[0], twin.loss(batch)[0])
 
@@ -78,7 +78,7 @@ def test_unknown_config_keys_are_rejected() -> None:
 def test_paper_sizes_forward_shapes() -> None:
     p = PROFILES["paper"]
     assert (p.global_size, p.fovea_size, p.epochs, p.lr, p.weight_decay) == (256, 128, 300, 3e-5, 0.01)
-    b = fake_batch(256, 128, p.wrench_window, b=1)
+    b = fake_batch(256, 128, p.wrench_rows, b=1)
     torch.manual_seed(0)
     gaze = GazeMDN(p.network_config("gaze_mdn"))
     assert gaze.predict(b[K.GLOBAL_VIEW]).shape == (1, 2, 2)
@@ -286,7 +286,7 @@ def test_force_net_uses_the_wrench() -> None:
     torch.manual_seed(0)
     p = get_profile("smoke")
     net = ForceNet(p.network_config("force_net")).eval()
-    b = fake_batch(p.global_size, p.fovea_size, p.wrench_window)
+    b = fake_batch(p.global_size, p.fovea_size, p.wrench_rows)
     other = b[K.WRENCH] + 1.0
     assert not torch.allclose(net(b[K.FOVEA], b[K.WRENCH]), net(b[K.FOVEA], other))
     with pytest.raises(ValueError, match="wrench"):
@@ -296,7 +296,7 @@ def test_force_net_uses_the_wrench() -> None:
 def test_no_gaze_with_force_needs_the_wrench() -> None:
     p = get_profile("smoke")
     net = NoGaze(p.network_config("no_gaze", with_wrench=True))
-    b = fake_batch(p.global_size, p.fovea_size, p.wrench_window)
+    b = fake_batch(p.global_size, p.fovea_size, p.wrench_rows)
     assert net(b[K.GLOBAL_VIEW], b[K.STATE], b[K.WRENCH]).shape == (B, 7)
     with pytest.raises(ValueError, match="wrench"):
         net(b[K.GLOBAL_VIEW], b[K.STATE])

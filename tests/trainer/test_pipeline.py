@@ -15,7 +15,7 @@ from trainer.registry import signing, store
 from trainer.synthetic import SyntheticSteps
 
 SMOKE = get_profile("smoke")
-SIZES = dict(global_size=SMOKE.global_size, fovea_size=SMOKE.fovea_size, window=SMOKE.wrench_window)
+SIZES = dict(global_size=SMOKE.global_size, fovea_size=SMOKE.fovea_size, window=SMOKE.wrench_rows)
 
 
 def data(seed: int) -> dict[str, SubtaskData]:

@@ -17,6 +17,7 @@ from services.cli import main as cli
 from services.kinematics.state import encode10
 from tests.trainer.conftest import POLICY, make_version
 from trainer.policy import Policy
+from trainer.profiles import get_profile
 from trainer.registry import aliases, signing, store
 from trainer.registry.announce import (
     build_announcement,
@@ -25,6 +26,8 @@ from trainer.registry.announce import (
     encode_announcement,
 )
 from trainer.registry.errors import IntegrityError, RegistryError, SignatureError
+
+SMOKE_ROWS = get_profile("smoke").wrench_rows  # the force net's F/T rows
 
 
 def trusted(home: Path) -> list[signing.PublicKey]:
@@ -200,7 +203,7 @@ def test_rebuilt_networks_compute_what_the_written_ones_did(home: Path) -> None:
         provenance=store.Provenance(profile="smoke"),
     )
     twin = store.load_version(path, trusted(home)).build("Rotate.force")
-    batch = fake_batch(32, 16, 8)
+    batch = fake_batch(32, 16, get_profile("smoke").wrench_rows)
     assert twin.config == net.config
     assert torch.equal(twin.loss(batch)[0], net.loss(batch)[0])
 
@@ -268,7 +271,7 @@ def test_a_loaded_version_acts_for_every_subtask(home: Path, ablation: str) -> N
     view = torch.rand(2, 3, 32, 32)
     state7 = np.array([0.4, 0.1, 0.2, 3.1, 0.0, 1.5, 0.04])
     for subtask in ("GraspBottle", "GraspCap", "Rotate"):
-        out = policy.act(subtask, view, state7, wrench=np.random.default_rng(0).normal(size=(8, 12)))
+        out = policy.act(subtask, view, state7, wrench=np.random.default_rng(0).normal(size=(SMOKE_ROWS, 12)))
         assert out.action7.shape == (7,) and np.isfinite(out.action7).all()
         if ablation == "none":
             assert out.gaze.shape == (2, 2) and np.all(np.abs(out.gaze) <= 1)

@@ -61,7 +61,7 @@ def test_m2r_train_smoke_publishes_a_verifiable_version(recorded_home: Path, tmp
     assert not (home / "runs").exists() or not any((home / "runs").iterdir())  # checkpoints cleaned up
     # the published policy acts on the robot side with real-sized inputs
     policy = Policy(loaded)
-    wrench = np.zeros((loaded.config["wrench_window"], 12))
+    wrench = np.zeros((loaded.config["wrench_history"] + loaded.config["wrench_window"], 12))
     for subtask in ("GraspBottle", "GraspCap", "Rotate"):
         out = policy.act(
             subtask, torch.rand(2, 3, 32, 32), np.array([0.4, 0.2, 0.2, 3.1, 0.0, 0.0, 0.08]), wrench

@@ -221,7 +221,7 @@ def build_corpus(
         split = "val" if uid in val_set else "train"
         for subtask, spec in specs.items():
             table = episode_steps(streams[uid], subtask, rate_hz=rate_hz, window=profile.wrench_window,
-                                  max_age_s=max_age_s)  # fmt: skip
+                                  history=profile.wrench_history, max_age_s=max_age_s)  # fmt: skip
             if table is None or not len(table):
                 notes.append(f"{uid}: no {subtask} steps")
                 continue
@@ -238,7 +238,7 @@ def build_corpus(
     for note in notes:
         log.info("%s", note)
     tables = {
-        s: {k: concat(v, s, profile.view_size, profile.wrench_window) for k, v in d.items()}
+        s: {k: concat(v, s, profile.view_size, profile.wrench_rows) for k, v in d.items()}
         for s, d in per_split.items()
     }
     for s in subtasks:

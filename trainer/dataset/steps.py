@@ -3,9 +3,12 @@
 Step k of a subtask is the instant t_k = span_start + k / rate_hz (span_start: the pedal event that began
 the subtask). At each instant every stream contributes its latest sample at or before t_k (capture clock):
 the stereo frame, the latest valid gaze, the joint state (the acting arm's calibrated 7-D state), and the
-F/T window = the last `window` wrench samples (both arms, 12 channels; padded with the first sample at the
-episode start). The target is action7(state(t_k), state(t_k + 1/rate_hz)), so a step exists only when
-its successor instant is still inside the span. Instants before every stream has a sample, or where a
+F/T window (both arms, 12 channels): `history` rows, the mean wrench of each of the last `history`
+control periods (oldest first; a period without a sample takes the latest sample before its end), then the
+last `window` raw samples; both padded with the first sample at the episode start. The raw samples show
+contact (32 ms at 500 Hz); the history shows where in a stroke or regrasp the hand is (1.6 s at 16 rows).
+The target is action7(state(t_k), state(t_k + 1/rate_hz)), so a step exists only when its successor
+instant is still inside the span. Instants before every stream has a sample, or where a
 stream's latest sample is older than `max_age_s` (a hole in a recovered shard), are left out and counted.
 
 Steps keep their order; a step's index in its episode's table is what label files and `m2r label mark
@@ -74,8 +77,29 @@ def _latest(times: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.searchsorted(times, t, side="right") - 1
 
 
+def period_means(
+    times_ns: np.ndarray, samples: np.ndarray, ends_ns: np.ndarray, period_ns: int
+) -> np.ndarray:
+    """Mean of the samples in each period (end - period_ns, end]; an empty period takes the latest sample
+    at or before its end, a period before the first sample the first sample. ends (...) → (..., C)."""
+    if not len(times_ns):
+        raise ValueError("period means need at least one sample")
+    csum = np.concatenate([np.zeros((1, samples.shape[1])), np.cumsum(samples, axis=0, dtype=np.float64)])
+    hi = np.searchsorted(times_ns, ends_ns, side="right")
+    lo = np.searchsorted(times_ns, ends_ns - period_ns, side="right")
+    count = (hi - lo)[..., None]
+    latest = samples[np.maximum(hi - 1, 0)]
+    return np.where(count > 0, (csum[hi] - csum[lo]) / np.maximum(count, 1), latest)
+
+
 def episode_steps(
-    ep: EpisodeStreams, subtask: str, *, rate_hz: float, window: int, max_age_s: float = 0.5
+    ep: EpisodeStreams,
+    subtask: str,
+    *,
+    rate_hz: float,
+    window: int,
+    history: int = 0,
+    max_age_s: float = 0.5,
 ) -> StepTable | None:
     """The subtask's steps of one episode, or None when the episode has no such span."""
     span = ep.spans().get(subtask)
@@ -97,6 +121,11 @@ def episode_steps(
     state = ep.state7[j, arm]
     used, frame_index = np.unique(f, return_inverse=True)
     win = np.maximum(w[:, None] + np.arange(-window + 1, 1)[None, :], 0)  # (N, T)
+    wrench = ep.wrench[win].astype(np.float32)
+    if history:
+        ends = t[:, None] - dt * np.arange(history - 1, -1, -1)[None, :]  # (N, H), oldest first
+        past = period_means(ep.wrench_t_ns, ep.wrench, ends, dt).astype(np.float32)
+        wrench = np.concatenate([past, wrench], axis=1)
     n = len(t)
     return StepTable(
         subtask=subtask,
@@ -109,7 +138,7 @@ def episode_steps(
         gaze=ep.gaze[g].astype(np.float32),
         state7=state,
         action7=action7(state, ep.state7[j_next, arm]) if n else np.zeros((0, 7)),
-        wrench=ep.wrench[win].astype(np.float32),
+        wrench=wrench,
         truth=ep.local_truth[j] if n else np.zeros(0, dtype=np.int8),
         dropped=int(n_grid - n),
     )
