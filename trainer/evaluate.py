@@ -66,7 +66,7 @@ def predict_action(net: nn.Module, batch: Mapping[str, torch.Tensor]) -> torch.T
     if kind == "local_action":
         return net(batch[K.FOVEA])
     if kind == "force_net":
-        return net(batch[K.FOVEA], batch[K.WRENCH])
+        return net(batch[K.FOVEA], batch[K.WRENCH], batch.get(K.STATE))
     if kind == "no_gaze":
         wrench = batch[K.WRENCH] if getattr(net, "transformer", None) is not None else None
         return net(batch[K.GLOBAL_VIEW], batch[K.STATE], wrench)

@@ -132,7 +132,7 @@ class Policy:
                 p_local = torch.sigmoid(self._net(subtask, "classifier")(fovea)).item()
                 route = "local" if p_local > LOCAL_THRESHOLD else "global"
             if route == "force":
-                out = self._net(subtask, "force")(fovea, ft)
+                out = self._net(subtask, "force")(fovea, ft, state)
             elif route == "local":
                 out = self._net(subtask, "local")(fovea)
             elif route == "global":

@@ -65,6 +65,7 @@ class Profile:
     # ours: mean F/T of each of the last N control periods before the raw window (trainer.dataset.steps),
     # so the force net can tell a stroke's start from its end and a regrasp from a stroke
     wrench_history: int = 0
+    force_gripper: bool = False  # ours: the force net also reads the gripper command (ForceNetConfig)
 
     def __post_init__(self) -> None:
         if self.view_size % self.global_size or not self.fovea_size <= self.view_size:
@@ -101,6 +102,7 @@ class Profile:
                 conv_channels=self.action_channels,
                 transformer=self.transformer_config(),
                 mlp_hidden=self.mlp_hidden,
+                gripper_input=self.force_gripper,
             )
         if kind == "no_gaze":
             return NoGazeConfig(
@@ -165,7 +167,10 @@ PROFILES: dict[str, Profile] = {
         local_channels=16,
         mlp_hidden=200,
         wrench_window=16,
-        wrench_history=16,  # 1.6 s; Rotate from the hand-over 5/18 → 9/18 (README, `m2r eval --from`)
+        # Rotate from the demonstration's hand-over (`m2r eval --from Rotate`, README): 5/18 with the raw
+        # window alone, 9/18 with a 1.6 s history, 14/18 with the history and the gripper command
+        wrench_history=16,
+        force_gripper=True,
         transformer_d_model=32,
         transformer_heads=4,
         transformer_layers=2,
@@ -188,6 +193,7 @@ PROFILES: dict[str, Profile] = {
         mlp_hidden=32,
         wrench_window=8,
         wrench_history=2,
+        force_gripper=True,
         transformer_d_model=16,
         transformer_heads=2,
         transformer_layers=1,

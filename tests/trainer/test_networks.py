@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -86,7 +87,7 @@ def test_paper_sizes_forward_shapes() -> None:
     assert GlobalAction(p.network_config("global_action"))(b[K.FOVEA], b[K.STATE], b[K.GAZE]).shape == (1, 7)
     assert LocalAction(p.network_config("local_action"))(b[K.FOVEA]).shape == (1, 7)
     assert Classifier(p.network_config("classifier"))(b[K.FOVEA]).shape == (1,)
-    assert ForceNet(p.network_config("force_net"))(b[K.FOVEA], b[K.WRENCH]).shape == (1, 7)
+    assert ForceNet(p.network_config("force_net"))(b[K.FOVEA], b[K.WRENCH], b[K.STATE]).shape == (1, 7)
     assert NoGaze(p.network_config("no_gaze"))(b[K.GLOBAL_VIEW], b[K.STATE]).shape == (1, 7)
 
 
@@ -288,9 +289,30 @@ def test_force_net_uses_the_wrench() -> None:
     net = ForceNet(p.network_config("force_net")).eval()
     b = fake_batch(p.global_size, p.fovea_size, p.wrench_rows)
     other = b[K.WRENCH] + 1.0
-    assert not torch.allclose(net(b[K.FOVEA], b[K.WRENCH]), net(b[K.FOVEA], other))
+    state = b[K.STATE]
+    assert not torch.allclose(net(b[K.FOVEA], b[K.WRENCH], state), net(b[K.FOVEA], other, state))
     with pytest.raises(ValueError, match="wrench"):
-        net(b[K.FOVEA], b[K.WRENCH][:, :-1])
+        net(b[K.FOVEA], b[K.WRENCH][:, :-1], state)
+
+
+def test_a_force_net_with_gripper_input_reads_the_state_s_gripper_only() -> None:
+    torch.manual_seed(0)
+    p = get_profile("smoke")
+    net = ForceNet(p.network_config("force_net")).eval()
+    assert p.force_gripper  # the smoke profile's, as the cpu profile's
+    plain = ForceNet(dataclasses.replace(p, force_gripper=False).network_config("force_net"))
+    assert plain.reads == ForceNet.reads
+    assert K.STATE in net.reads and K.STATE not in ForceNet.reads  # the paper's reads no state
+    b = fake_batch(p.global_size, p.fovea_size, p.wrench_rows)
+    out = net(b[K.FOVEA], b[K.WRENCH], b[K.STATE])
+    moved = b[K.STATE].clone()
+    moved[:, :9] += 1.0  # pose features: not read
+    assert torch.equal(net(b[K.FOVEA], b[K.WRENCH], moved), out)
+    moved[:, 9] += 1.0  # the gripper
+    assert not torch.allclose(net(b[K.FOVEA], b[K.WRENCH], moved), out)
+    with pytest.raises(ValueError, match="gripper"):
+        net(b[K.FOVEA], b[K.WRENCH])
+    assert torch.isfinite(net.loss(b)[0])
 
 
 def test_no_gaze_with_force_needs_the_wrench() -> None:

@@ -7,7 +7,10 @@ linear embedding of that channel's T-sample window plus a learned channel embedd
 between channels, which is what the paper attends over ("useful F/T information from both arms"), and
 the 12×12 maps and their rollout (Abnar & Zuidema 2020) say which arm and axis the action draws on.
 
-    force_net(fovea (B, E, 3, F, F), wrench (B, T, 12)) → action (B, 7)
+    force_net(fovea (B, E, 3, F, F), wrench (B, T, 12)[, gripper (B, 1)]) → action (B, 7)
+
+With `gripper_input` (ours, not the paper's) the normalised gripper command joins the features before the
+MLP: whether the fingers are open or squeezing the cap, which the F/T alone leaves ambiguous.
     attention_maps(wrench) → [(B, heads, 12, 12)] per layer;  attention_rollout(wrench) → (B, 12, 12)
 """
 
@@ -53,6 +56,10 @@ class ForceNetConfig:
     mlp_hidden: int = 200
     mlp_layers: int = 3
     action_dim: int = K.ACTION_DIM
+    gripper_input: bool = False
+
+
+GRIPPER_FEATURE = slice(9, 10)  # the gripper in services.kinematics.state.encode10's layout
 
 
 class EncoderBlock(nn.Module):
@@ -141,15 +148,24 @@ class ForceNet(nn.Module):
             3 * config.eyes, config.conv_channels, config.kernel_size, config.fovea_size
         )
         self.transformer = WrenchTransformer(config.transformer)
-        in_dim = self.cnn.out_dim + config.transformer.out_dim
+        in_dim = self.cnn.out_dim + config.transformer.out_dim + int(config.gripper_input)
         self.head = mlp(in_dim, config.mlp_hidden, config.mlp_layers, config.action_dim)
+        if config.gripper_input:
+            self.reads = (*ForceNet.reads, K.STATE)
 
-    def forward(self, fovea: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
-        features = torch.cat([self.cnn(stack_eyes(fovea)), self.transformer(wrench)], dim=-1)
-        return self.head(features)  # (B, action_dim)
+    def forward(
+        self, fovea: torch.Tensor, wrench: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """`state`: the normalised 10-D state (B, 10), read only with gripper_input."""
+        parts = [self.cnn(stack_eyes(fovea)), self.transformer(wrench)]
+        if self.config.gripper_input:
+            if state is None:
+                raise ValueError("this force net reads the gripper: pass the state")
+            parts.append(state[:, GRIPPER_FEATURE])
+        return self.head(torch.cat(parts, dim=-1))  # (B, action_dim)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        mse = F.mse_loss(self(batch[K.FOVEA], batch[K.WRENCH]), batch[K.ACTION])
+        mse = F.mse_loss(self(batch[K.FOVEA], batch[K.WRENCH], batch.get(K.STATE)), batch[K.ACTION])
         return mse, {"mse": mse.detach()}
 
     @torch.no_grad()
