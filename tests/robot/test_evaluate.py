@@ -242,3 +242,10 @@ def test_from_rotate_the_demonstration_hands_over_to_the_policy_and_only_rotate_
     assert "paper, DA-force, 18 trials | 83.3 % |" in table
     with pytest.raises(ConfigError, match="comes after"):
         E.EvalConfig(handoff="Rotate", until="GraspCap")
+
+
+def test_m2r_eval_refuses_a_hand_over_after_the_last_scored_subtask(home: Path, tmp_path: Path) -> None:
+    smoke_version(home)
+    done = run_eval(home, tmp_path / "out", "--from", "Rotate", "--until", "GraspCap")
+    assert done.returncode == 2 and "hand-over subtask Rotate comes after GraspCap" in done.stderr
+    assert not (tmp_path / "out" / "eval.json").exists()
