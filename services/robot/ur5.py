@@ -26,18 +26,19 @@ it must be picklable (a module-level object): tests pass a fake controller's fac
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing as mp
 import os
 import queue
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from services.common.config import limits
 from services.robot import servo_loop
 from services.robot.peripherals import HardwarePeripherals, PeripheralSettings
-from services.robot.robot import ARMS, Observation, Robot, RobotError, Sent
+from services.robot.robot import ARMS, Observation, ObservationSpec, Robot, RobotError, Sent
 from services.robot.safety import SafetyLimits
 from services.robot.servo_loop import ServoConfig
 
@@ -120,6 +121,15 @@ class UR5Robot(Robot):
         self._stalls_seen = 0
         self.servo_errors: list[str] = []
 
+    @property
+    def observation_spec(self) -> ObservationSpec:
+        """At the devices' F/T rate and this robot's control rate, keeping at least a control period of
+        F/T samples (a version's F/T history averages each period: services.robot.runtime.WrenchInput)."""
+        rate = self.settings.devices.wrench_hz
+        base = super().observation_spec
+        window = max(base.wrench_window, math.ceil(rate / self.control_hz))
+        return replace(base, wrench_rate_hz=rate, wrench_window=window, control_hz=self.control_hz)
+
     def servo_config(self) -> ServoConfig:
         s = self.settings
         return ServoConfig(
@@ -145,7 +155,7 @@ class UR5Robot(Robot):
         self.peripherals = (
             self._peripherals_given
             if self._peripherals_given is not None
-            else HardwarePeripherals(self.settings.devices)
+            else HardwarePeripherals(self.settings.devices, window=self.observation_spec.wrench_window)
         )
         self.peripherals.open()
         try:

@@ -150,3 +150,20 @@ def test_killing_the_agent_leaves_the_arms_stopped(fake_cell, router, home: Path
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)
         proc.stdout.close()
+
+
+def test_the_observation_spec_follows_the_f_t_rate_and_keeps_a_control_period_of_samples() -> None:
+    """A version's F/T history averages each control period's samples (runtime.WrenchInput): at 1 kHz
+    and 10 Hz that is 100 rows, more than the 64 kept by default."""
+    import dataclasses
+
+    from services.robot.runtime import WrenchInput
+    from services.robot.ur5 import UR5Settings
+
+    settings = UR5Settings()
+    fast = dataclasses.replace(settings, devices=dataclasses.replace(settings.devices, wrench_hz=1000.0))
+    spec = UR5Robot(fast, control_hz=10.0).observation_spec
+    assert (spec.wrench_rate_hz, spec.wrench_window, spec.control_hz) == (1000.0, 100, 10.0)
+    assert UR5Robot(settings, control_hz=10.0).observation_spec.wrench_window == 64
+    policy = dataclasses.replace(scripted_policy(lambda *a: np.zeros(7)), wrench_history=16)
+    assert WrenchInput.for_policy(policy, spec, 0.1).period_rows == 100
