@@ -303,7 +303,9 @@ def evaluate(
                     runtime.policy = replace(loaded, policy=Handoff(oracle, loaded.policy, config.handoff))
                 trial, run = run_trial(i, start, robot, runtime, writer, config.subtasks)
                 trials.append(trial)
-                inference.extend(run.inference_ms)
+                acted = zip(run.inference_ms, run.inference_subtasks, strict=True)
+                # the policy's steps, not the demonstration's before a hand-over
+                inference.extend(ms for ms, s in acted if s in config.subtasks)
                 steps.extend(run.step_ms)
                 if progress is not None:
                     progress(trial)

@@ -112,6 +112,7 @@ class EpisodeResult:
     step_ms: list[float]
     holds: dict[str, int]
     overruns: int
+    inference_subtasks: list[str] = field(default_factory=list)  # the subtask of each inference_ms
 
 
 class WrenchInput:
@@ -228,7 +229,7 @@ class PolicyRuntime:
     ) -> EpisodeResult:
         policy, robot = self.policy, self.robot
         tracker = SubtaskTracker(self.rule, self.period_s)
-        inference, step_times = [], []
+        inference, inference_subtasks, step_times = [], [], []
         holds: dict[str, int] = {}
         overruns = 0
         outcome = "done"
@@ -281,6 +282,7 @@ class PolicyRuntime:
                 action = policy.policy.act(subtask, views, obs.state7[arm], window)
                 infer_ms = (time.perf_counter_ns() - t1) / 1e6
                 inference.append(infer_ms)
+                inference_subtasks.append(subtask)
                 self.inference.add(infer_ms)
                 late = safety.is_stalled(obs.stamp_ns, robot.now_ns(), self.period_s, robot.limits)
                 if safety.invalid_vector(action.action7, (7,)):
@@ -317,6 +319,7 @@ class PolicyRuntime:
             transitions=list(tracker.history),
             reached=tracker.subtask,
             inference_ms=inference,
+            inference_subtasks=inference_subtasks,
             step_ms=step_times,
             holds=holds,
             overruns=overruns,

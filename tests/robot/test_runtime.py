@@ -130,6 +130,7 @@ def test_the_runtime_switches_subtasks_and_arms_by_the_rule() -> None:
     right_grip = [s.sent.target7["right"][6] for s in steps]
     assert right_grip[first_cap - 1] < 0.068 and len(set(np.round(right_grip[first_cap:], 9))) == 1
     assert len(result.inference_ms) == result.steps and all(ms >= 0 for ms in result.inference_ms)
+    assert result.inference_subtasks == subtasks  # each inference time with the subtask it acted in
     assert robot.interventions.total() == 0
 
 
