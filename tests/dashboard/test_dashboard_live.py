@@ -175,8 +175,10 @@ def test_web_viewer_in_headless_chromium_shows_stereo_gaze_and_plots(router, tmp
             return all(_colour_pixels(image, rgb) > 20_000 for rgb in EYE_RGB.values())
 
         with FakeFleet(router.endpoint, FLEET, STATIONS, rates_hz=BROWSER_RATES_HZ) as fleet:
-            deadline = time.monotonic() + 40
-            # At least 8 s of data, so the plots hold some history.
+            # Up to 90 s: headless Chromium rasterises in software and falls behind on a loaded machine
+            # (it missed 40 s once while a training run took both cores). At least 8 s of data, so the
+            # plots hold some history.
+            deadline = time.monotonic() + 90
             while time.monotonic() < deadline and not (live_dimmed and fleet.published["stereo"] >= 32):
                 # A frame is dimmed while the next one decodes: its hue shows either way.
                 image = screenshot()
