@@ -5,8 +5,9 @@
     evaluation.result          # m2r.v1.EvaluationResult;  to_json() / to_markdown()
 
 Initial poses as in the paper ("reproduced from the initial positions recorded in the randomly sampled
-validation set"): the policy's provenance names its training episodes; the trainer's own seeded 90/10 split
-(trainer.dataset.build.split_episodes, seed 0, the profile's val_fraction) says which were validation;
+validation set"): the version's config.json lists its validation episodes (the trainer's seeded 90/10
+split, trainer.dataset.build.split_episodes; for a version without that list, the split is recomputed at
+seed 0 from the episodes its provenance names);
 the catalog (M2R_HOME/catalog.sqlite) gives their bottle and simulator seed, and a trial with that seed
 starts exactly as that demonstration did (bottle pose, cap torque, home poses: services.sim.rig). Trials
 take those episodes in an order seeded by S, each once before any is used again.
@@ -91,7 +92,8 @@ class TrialStart:
 
 
 def validation_starts(model_version, home: Path, bottle: str) -> list[TrialStart]:
-    """The starts of the version's validation episodes of `bottle` that carry a simulator seed."""
+    """The starts of the version's validation episodes of `bottle` that carry a simulator seed: those its
+    config.json lists (the split of its own --seed), else the split recomputed at seed 0."""
     from services.ingest.catalog import Catalog, CatalogError
     from trainer.dataset.build import split_episodes
     from trainer.profiles import PROFILES
@@ -99,9 +101,11 @@ def validation_starts(model_version, home: Path, bottle: str) -> list[TrialStart
     uids = [s.episode_uid for s in model_version.provenance.shards]
     if not uids:
         return []
-    profile = PROFILES.get(model_version.provenance.profile)
-    val_fraction = profile.val_fraction if profile is not None else 0.1
-    _, val = split_episodes(uids, val_fraction, 0)
+    val = (model_version.config.get("dataset") or {}).get("val_episodes")
+    if val is None:  # a version written without its dataset description
+        profile = PROFILES.get(model_version.provenance.profile)
+        val_fraction = profile.val_fraction if profile is not None else 0.1
+        _, val = split_episodes(uids, val_fraction, 0)
     try:
         with Catalog.open_readonly(Path(home)) as catalog:
             records = [catalog.get(uid) for uid in val]

@@ -133,6 +133,11 @@ def test_trials_start_from_the_policys_validation_episodes(home: Path) -> None:
         assert start.repeat == [s.episode_uid for s in twice[:k]].count(start.episode_uid)
     assert sorted(s.repeat for s in twice) == [0] * len(val) + [1] * len(val)
     assert E.trial_starts(mv, home, "B", 2, seed=0)[0].source == "region"  # no validation episode of B
+    # a version trained with another --seed lists its own validation episodes: those, not seed 0's
+    own = split_episodes(uids, 0.1, 7)[1]
+    assert set(own) != set(val)
+    mv.config["dataset"] = {"split_seed": 7, "val_episodes": own}
+    assert {s.episode_uid for s in E.trial_starts(mv, home, "A", 20, seed=0)} == set(own)
 
 
 def test_the_oracle_repeats_the_last_regrasp_and_stroke_past_the_demonstrated_rotate() -> None:
