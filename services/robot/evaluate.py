@@ -299,10 +299,10 @@ def evaluate(
             runtime = PolicyRuntime(
                 robot, loaded, rule=config.rule, control_hz=config.control_hz, last_subtask=config.until
             )
+            if demos is not None:
+                from services.robot.ceiling import Handoff  # ceiling imports this module
             for i, start in enumerate(starts):
                 if demos is not None:
-                    from services.robot.ceiling import Handoff
-
                     oracle = demos.oracle(demos.record(start.seed))
                     runtime.policy = replace(loaded, policy=Handoff(oracle, loaded.policy, config.handoff))
                 trial, run = run_trial(i, start, robot, runtime, writer, config.subtasks)

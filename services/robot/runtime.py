@@ -119,7 +119,7 @@ class WrenchInput:
     """The F/T rows a version reads, built from observations as its training data was
     (trainer.dataset.steps): the mean wrench of each of the last `history` control periods, oldest first
     (before an episode's first step: its first period), then the last `window` raw samples (0: all the
-    observation holds). One per episode: `reset` when it begins."""
+    observation holds). One per episode: it keeps the periods it has seen."""
 
     def __init__(self, window: int, history: int, period_rows: int) -> None:
         self.window, self.history, self.period_rows = window, history, max(1, period_rows)
@@ -139,9 +139,6 @@ class WrenchInput:
                 f"{spec.wrench_window} (wrench_window)"
             )
         return cls(policy.wrench_window, policy.wrench_history, period_rows)
-
-    def reset(self) -> None:
-        self._past.clear()
 
     def __call__(self, wrench: np.ndarray) -> np.ndarray:
         """(rows, 12) newest last → (history + window, 12)."""

@@ -7,11 +7,12 @@ linear embedding of that channel's T-sample window plus a learned channel embedd
 between channels, which is what the paper attends over ("useful F/T information from both arms"), and
 the 12×12 maps and their rollout (Abnar & Zuidema 2020) say which arm and axis the action draws on.
 
-    force_net(fovea (B, E, 3, F, F), wrench (B, T, 12)[, gripper (B, 1)]) → action (B, 7)
-
-With `gripper_input` (ours, not the paper's) the normalised gripper command joins the features before the
-MLP: whether the fingers are open or squeezing the cap, which the F/T alone leaves ambiguous.
+    force_net(fovea (B, E, 3, F, F), wrench (B, T, 12), state (B, 10) | None) → action (B, 7)
     attention_maps(wrench) → [(B, heads, 12, 12)] per layer;  attention_rollout(wrench) → (B, 12, 12)
+
+With `gripper_input` (ours, not the paper's) the normalised gripper command, the state's last feature,
+joins the features before the MLP: whether the fingers are open or squeezing the cap, which the F/T alone
+leaves ambiguous. Without it the state is not read.
 """
 
 from __future__ import annotations
