@@ -122,6 +122,7 @@ class Robot(ABC):
         self.interventions = InterventionCounter()
         self._connected = False
         self._last: Sent | None = None  # the last command sent (the reference for the step limits)
+        self._seen: Observation | None = None  # the last observation returned in this episode
 
     # -- specs (known while disconnected) -------------------------------------------------------------
     @property
@@ -142,7 +143,7 @@ class Robot(ABC):
             raise RobotError(f"{self.name}: already connected")
         self._connect()
         self._connected = True
-        self._last = None
+        self._last = self._seen = None
 
     def disconnect(self) -> None:
         if not self._connected:
@@ -151,7 +152,7 @@ class Robot(ABC):
             self._disconnect()
         finally:
             self._connected = False
-            self._last = None
+            self._last = self._seen = None
 
     def __enter__(self) -> Robot:
         self.connect()
@@ -165,11 +166,13 @@ class Robot(ABC):
         self._require()
         self._begin_episode(seed)
         self._last = None
+        self._seen = None
 
     # -- the control step ----------------------------------------------------------------------------
     def observe(self) -> Observation:
         self._require()
-        return self._read()
+        self._seen = self._read()
+        return self._seen
 
     def act(self, command: Command) -> Sent:
         """Clamp `command` by the safety rules, send it, return what was sent."""
@@ -222,9 +225,11 @@ class Robot(ABC):
         return sent
 
     def _previous(self) -> Sent:
-        """The last command sent; at an episode's start, the measured state (what holding means then)."""
+        """The last command sent; at an episode's start, the measured state (what holding means then):
+        the one the caller last observed, so a hold or an untouched arm sends what the policy saw even while
+        the arms still settle at home."""
         if self._last is None:
-            obs = self._read()
+            obs = self._seen if self._seen is not None else self._read()
             self._last = Sent({a: obs.state7[a].copy() for a in ARMS}, {a: obs.q_rad[a].copy() for a in ARMS})
         return self._last
 

@@ -82,6 +82,9 @@ class UR5Settings:
     connect_timeout_s: float = field(default=20.0, metadata=limits(min=0.5, max=300.0))
     home_timeout_s: float = field(default=60.0, metadata=limits(min=1.0, max=600.0))
     home_tolerance_rad: float = field(default=0.01, metadata=limits(min=1e-4, max=0.2))
+    home_still_rad: float = field(
+        default=1e-4, metadata=limits(min=1e-6, max=0.01)
+    )  # moved between two reads: at rest
     home_q_rad: dict[str, list[float]] = field(
         default_factory=lambda: {arm: list(q) for arm, q in HOME_Q_RAD.items()}
     )
@@ -243,12 +246,24 @@ class UR5Robot(Robot):
         home = {arm: np.asarray(s.home_q_rad[arm], dtype=float) for arm in ARMS}
         self._write_target(home, servo_loop.MODE_HOME)
         deadline = time.monotonic() + s.home_timeout_s
+        before, before_tick = None, -1.0
         while True:
             state = self._checked_state()
-            err = max(float(np.max(np.abs(state[servo_loop.S_Q[arm]] - home[arm]))) for arm in ARMS)
+            q = np.concatenate([state[servo_loop.S_Q[arm]] for arm in ARMS])
+            err = float(np.max(np.abs(q - np.concatenate([home[arm] for arm in ARMS]))))
             ref_err = max(float(np.max(np.abs(state[servo_loop.S_REF[arm]] - home[arm]))) for arm in ARMS)
-            if err <= s.home_tolerance_rad and ref_err <= 1e-9:
+            # Home means there and at rest: the joints lag the reference, and an episode whose first
+            # observation is taken while they still creep would start from a state that is already gone.
+            tick = state[servo_loop.S_TICKS]
+            still = (
+                before is not None
+                and tick > before_tick
+                and float(np.max(np.abs(q - before))) <= s.home_still_rad
+            )
+            if err <= s.home_tolerance_rad and ref_err <= 1e-9 and still:
                 break
+            if tick > before_tick:
+                before, before_tick = q, tick
             if self._stopped(state):
                 raise RobotError("ur5: a protective or emergency stop interrupted the move home")
             if time.monotonic() > deadline:

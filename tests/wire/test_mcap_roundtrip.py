@@ -34,7 +34,10 @@ def test_every_message_round_trips_through_mcap(tmp_path: Path) -> None:
     for name, message in messages.items():
         schema_name, proto = decoded[f"/{name}"]
         assert schema_name == message.DESCRIPTOR.full_name
-        assert proto.SerializeToString() == message.SerializeToString(), name
+        # Map fields have no wire order: compare deterministic encodings (keys sorted).
+        assert proto.SerializeToString(deterministic=True) == message.SerializeToString(deterministic=True), (
+            name
+        )
     schema_name, image_back = decoded["/stereo/left/compressed"]
     assert schema_name == "foxglove.CompressedImage"
     assert image_back.data == messages["StereoFrame"].left.jpeg
