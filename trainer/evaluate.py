@@ -6,9 +6,11 @@ on today's validation split, and the regression gate of the retraining service.
                                                   these datasets, in these datasets' normalised units
     regression_gate(candidate, previous, bound)   GateResult: publish or not, and why
 
-Action losses are ℓ2 in normalised units. To compare a version with a candidate trained on other
-normalisation stats, the version sees inputs normalised with its own stats and its predictions are mapped
-to raw Δ state and renormalised with the candidate's stats: both are scored on the same targets.
+Action losses are ℓ2 in normalised units; a gaze MDN is scored by the squared distance of its predicted
+gaze (GazeMDN.predict) to the recorded one, in normalised image units, so versions trained with and without
+GazeMDNConfig.mean_weight compare on what the policy uses. To compare a version with a candidate trained
+on other normalisation stats, the version sees inputs normalised with its own stats and its predictions are
+mapped to raw Δ state and renormalised with the candidate's stats: both are scored on the same targets.
 """
 
 from __future__ import annotations
@@ -100,6 +102,9 @@ def score(
                 pred = _renormalize(pred, inputs.normalization, ds.normalization, ds.subtask)
             target = torch.stack([ds.action[i] for i in rows])
             loss = F.mse_loss(pred, target)
+        elif net.kind == "gaze_mdn":
+            # the gaze the policy acts on, whatever objective the net was trained with (mean_weight)
+            loss = (net.predict(batch[K.GLOBAL_VIEW]) - batch[K.GAZE]).square().sum(-1).mean()
         else:
             loss, _ = net.loss(batch)
         total += float(loss) * len(rows)

@@ -56,6 +56,7 @@ class Profile:
     transformer_layers: int
     transformer_ff_dim: int
     gaze_components: int = 8
+    gaze_mean_weight: float = 0.0  # ours: GazeMDNConfig.mean_weight (0: the paper's NLL alone)
     val_fraction: float = 0.1  # by episode (paper: 90/10)
     # closed-loop robustness, ours (trainer.dataset.augment): waits left out, state noise with
     # corrective targets for the networks that read the state
@@ -83,6 +84,7 @@ class Profile:
                 conv_strides=self.gaze_strides,
                 mlp_hidden=self.mlp_hidden,
                 components=self.gaze_components,
+                mean_weight=self.gaze_mean_weight,
             )
         if kind == "global_action":
             return GlobalActionConfig(
@@ -162,6 +164,10 @@ PROFILES: dict[str, Profile] = {
         batch_size=32,
         gaze_channels=(16, 16, 32, 32, 32),
         gaze_strides=(2, 2, 1, 1, 1),  # SpatialSoftmax over 16×16
+        # the gaze MDNs' mean term (GazeMDNConfig.mean_weight), 120 demonstrations: master validation error
+        # (median, px at 256²) GraspBottle 9.8 → 5.1, GraspCap 11.1 → 6.2 (with its painted views); in the
+        # twin from the demonstration's hand-over, GraspCap 3 → 7 of 12 (weights 0 / 1000; 100: 6, 10⁴: 7)
+        gaze_mean_weight=1000.0,
         action_channels=(16, 32, 32, 64),  # 32 → 2×2×64
         classifier_channels=(8, 16, 32),
         local_channels=16,
@@ -187,6 +193,7 @@ PROFILES: dict[str, Profile] = {
         batch_size=16,
         gaze_channels=(4, 4, 8, 8, 8),
         gaze_strides=(2, 1, 1, 1, 1),
+        gaze_mean_weight=1000.0,
         action_channels=(4, 8),
         classifier_channels=(4, 8),
         local_channels=4,

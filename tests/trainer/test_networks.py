@@ -188,6 +188,52 @@ def test_mdn_nll_equals_log_sum_exp_of_its_full_covariance_gaussians() -> None:
     assert set(metrics) == {"nll"}
 
 
+def test_mdn_mean_term_adds_the_weighted_squared_error_of_the_mixture_mean() -> None:
+    cfg = GazeMDNConfig(image_size=32, conv_channels=(4,) * 5, conv_strides=(2, 1, 1, 1, 1), mlp_hidden=16)
+    batch = fake_batch(32, 16, 8)
+    torch.manual_seed(0)
+    plain = GazeMDN(cfg)
+    torch.manual_seed(0)
+    weighted = GazeMDN(dataclasses.replace(cfg, mean_weight=50.0))
+    logits, means, _ = weighted.params(batch[K.GLOBAL_VIEW])
+    mixture_mean = (torch.softmax(logits, -1)[..., None] * means).sum(1)  # (B, 4)
+    mse = ((mixture_mean - batch[K.GAZE].flatten(1)) ** 2).sum(-1).mean()
+    nll, _ = plain.loss(batch)
+    loss, metrics = weighted.loss(batch)
+    assert set(metrics) == {"nll", "mean_sq_err"} and metrics["nll"].item() == pytest.approx(nll.item())
+    assert metrics["mean_sq_err"].item() == pytest.approx(mse.item(), rel=1e-5)
+    assert loss.item() == pytest.approx(nll.item() + 50.0 * mse.item(), rel=1e-5)
+    with pytest.raises(ConfigError):
+        GazeMDNConfig(mean_weight=-1.0)
+
+
+def test_the_mean_term_teaches_the_mdn_a_coupled_coordinate_the_nll_alone_leaves_at_the_mean() -> None:
+    """Stereo-coupled targets (both eyes' y equal, x a disparity apart) read off a bright pixel: after the
+    same 150 steps the mean term's net is within ~0.5 px of 16, the NLL's alone several px off (seeded)."""
+    gen = torch.Generator().manual_seed(1)
+    n, size = 256, 16
+    px = torch.randint(2, size - 2, (n, 2), generator=gen)
+    views = torch.zeros(n, 2, 3, size, size)
+    views[torch.arange(n), :, :, px[:, 1], px[:, 0]] = 1.0
+    centre = (2 * (px.float() + 0.5) / size - 1)[:, None, :].expand(n, 2, 2).clone()
+    centre[:, 1, 0] -= 0.1  # disparity
+    batch = {K.GLOBAL_VIEW: views, K.GAZE: centre}
+    cfg = GazeMDNConfig(image_size=size, conv_channels=(8,) * 5, conv_strides=(1,) * 5, mlp_hidden=32)
+
+    def y_error(mean_weight: float) -> float:
+        torch.manual_seed(0)
+        net = GazeMDN(dataclasses.replace(cfg, mean_weight=mean_weight))
+        opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+        for _ in range(150):
+            opt.zero_grad()
+            net.loss(batch)[0].backward()
+            opt.step()
+        return (net.predict(views)[..., 1] - centre[..., 1]).abs().mean().item()
+
+    weighted, plain = y_error(100.0), y_error(0.0)
+    assert weighted < 0.15 and weighted < 0.5 * plain  # measured: 0.07 and 0.26 (normalised units)
+
+
 def test_mdn_predict_is_the_most_weighted_components_mean() -> None:
     torch.manual_seed(0)
     net = GazeMDN(

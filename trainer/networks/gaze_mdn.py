@@ -39,9 +39,13 @@ class GazeMDNConfig:
     mlp_layers: int = 2  # hidden FC layers
     components: int = 8
     min_std: float = 1e-2  # floor of each component's per-axis scale, normalised units (~1.3 px at 256)
+    # ours, 0 = the paper's loss: + mean_weight · ‖mixture mean − gaze‖² (normalised units). With the NLL
+    # alone the MDN explained the stereo-coupled y by the covariance and left its mean near the data's
+    # (cpu profile, GraspCap: predicted y spread 1.7 px against the labels' 17); see the loss.
+    mean_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.components < 1 or self.eyes < 1 or self.min_std <= 0:
+        if self.components < 1 or self.eyes < 1 or self.min_std <= 0 or self.mean_weight < 0:
             raise ConfigError(f"bad gaze MDN config: {self}")
 
     @property
@@ -101,8 +105,23 @@ class GazeMDN(nn.Module):
         return -self(batch[K.GLOBAL_VIEW]).log_prob(gaze)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        nll = self.nll(batch).mean()
-        return nll, {"nll": nll.detach()}
+        """The NLL (the paper's Eq. 4), plus `mean_weight` times the squared error of the mixture's mean.
+
+        Why the second term: a full-covariance component can fit the strongly coupled 4-D gaze (both
+        eyes' y nearly equal, x a disparity apart) with a broad marginal along the shared direction, where
+        the NLL's pull on the mean is weak (∝ the small precision there); the mean then stays near the
+        data's mean in y. A linear read-out of the same encoder's keypoints had R² 0.83 for y where the
+        MDN's mean had ~0. The squared error pulls the mean to the gaze whatever the covariance does."""
+        gaze = batch[K.GAZE].flatten(1)  # (B, E, 2) → (B, 2E): x_l, y_l, x_r, y_r
+        logits, means, scale_tril = self.params(batch[K.GLOBAL_VIEW])
+        nll = -self.mixture(logits, means, scale_tril).log_prob(gaze).mean()
+        parts = {"nll": nll.detach()}
+        if not self.config.mean_weight:
+            return nll, parts
+        mean = (torch.softmax(logits, -1)[..., None] * means).sum(1)  # (B, 2E)
+        mse = (mean - gaze).square().sum(-1).mean()
+        parts["mean_sq_err"] = mse.detach()
+        return nll + self.config.mean_weight * mse, parts
 
     @torch.no_grad()
     def predict(self, global_view: torch.Tensor) -> torch.Tensor:
