@@ -185,7 +185,10 @@ def test_mdn_nll_equals_log_sum_exp_of_its_full_covariance_gaussians() -> None:
     assert torch.allclose(net.nll(batch).double(), expected, rtol=1e-4, atol=1e-4)
     loss, metrics = net.loss(batch)
     assert loss.item() == pytest.approx(expected.mean().item(), rel=1e-4)
-    assert set(metrics) == {"nll"}
+    assert set(metrics) == {"nll", "err_px"}
+    best = means[torch.arange(B), logits.argmax(-1)].clamp(-1, 1).reshape(B, 2, 2)
+    err = ((best - batch[K.GAZE]).norm(dim=-1) * 128).mean()  # px of a 256² view
+    assert metrics["err_px"].item() == pytest.approx(err.item(), rel=1e-5)
 
 
 def test_mdn_mean_term_adds_the_weighted_squared_error_of_the_mixture_mean() -> None:
@@ -200,7 +203,9 @@ def test_mdn_mean_term_adds_the_weighted_squared_error_of_the_mixture_mean() -> 
     mse = ((mixture_mean - batch[K.GAZE].flatten(1)) ** 2).sum(-1).mean()
     nll, _ = plain.loss(batch)
     loss, metrics = weighted.loss(batch)
-    assert set(metrics) == {"nll", "mean_sq_err"} and metrics["nll"].item() == pytest.approx(nll.item())
+    assert set(metrics) == {"nll", "err_px", "mean_sq_err"} and metrics["nll"].item() == pytest.approx(
+        nll.item()
+    )
     assert metrics["mean_sq_err"].item() == pytest.approx(mse.item(), rel=1e-5)
     assert loss.item() == pytest.approx(nll.item() + 50.0 * mse.item(), rel=1e-5)
     with pytest.raises(ConfigError):

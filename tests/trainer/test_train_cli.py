@@ -57,6 +57,7 @@ def test_m2r_train_smoke_publishes_a_verifiable_version(recorded_home: Path, tmp
         assert rows[name]["zero_motion_loss"] > 0 and np.isfinite(rows[name]["loss"])
         assert loaded.metrics[f"{name}/val_zero_motion_loss"] == rows[name]["zero_motion_loss"]
     assert "accuracy" in rows["GraspCap.classifier"] and "nll" in rows["GraspBottle.gaze"]
+    assert 0 <= rows["GraspBottle.gaze"]["err_px"] < 256 * 1.5  # px of a 256² view
     assert result["data"]["steps"]["GraspCap"]["val"] > 0
     assert not (home / "runs").exists() or not any((home / "runs").iterdir())  # checkpoints cleaned up
     # the published policy acts on the robot side with real-sized inputs

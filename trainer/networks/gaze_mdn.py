@@ -11,6 +11,7 @@ independent per-eye mixtures could. Gaze is in normalised image coordinates (tra
 
     gaze_mdn(global_view (B, E, 3, S, S)) → MixtureSameFamily with event shape (2E,)
     nll(batch) → (B,);  predict(global_view) → (B, E, 2), the mean of the most-weighted component
+    loss(batch) → the NLL (+ the mean term, GazeMDNConfig.mean_weight); its parts: nll, err_px (px at 256²)
 """
 
 from __future__ import annotations
@@ -115,13 +116,20 @@ class GazeMDN(nn.Module):
         gaze = batch[K.GAZE].flatten(1)  # (B, E, 2) → (B, 2E): x_l, y_l, x_r, y_r
         logits, means, scale_tril = self.params(batch[K.GLOBAL_VIEW])
         nll = -self.mixture(logits, means, scale_tril).log_prob(gaze).mean()
-        parts = {"nll": nll.detach()}
+        parts = {"nll": nll.detach(), "err_px": self._error_px(logits, means, gaze)}
         if not self.config.mean_weight:
             return nll, parts
         mean = (torch.softmax(logits, -1)[..., None] * means).sum(1)  # (B, 2E)
         mse = (mean - gaze).square().sum(-1).mean()
         parts["mean_sq_err"] = mse.detach()
         return nll + self.config.mean_weight * mse, parts
+
+    @torch.no_grad()
+    def _error_px(self, logits: torch.Tensor, means: torch.Tensor, gaze: torch.Tensor) -> torch.Tensor:
+        """Mean distance of predict()'s gaze to `gaze` (B, 2E), per eye, in px of a 256² view (the paper's
+        size, whatever the profile's): how far the fovea lands from where the human looked."""
+        best = means[torch.arange(means.shape[0], device=means.device), logits.argmax(-1)].clamp(-1.0, 1.0)
+        return ((best - gaze).reshape(-1, self.config.eyes, 2).norm(dim=-1) * 128.0).mean()
 
     @torch.no_grad()
     def predict(self, global_view: torch.Tensor) -> torch.Tensor:
