@@ -16,7 +16,9 @@ the scene at the cap, 0.74 m from the eyes).
 
 Every profile leaves the demonstrator's waits out, trains the nets that read the state on noisy states
 with corrective targets, and trains the gaze MDN on views with random rectangles painted over them, so that
-it finds the target and not the (human) hands (trainer.dataset.augment; ours, not the paper's).
+it finds the target and not the (human) hands (trainer.dataset.augment; ours, not the paper's). The cpu
+and smoke profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
+(`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 `network_config(kind)` turns a profile into a network's config dataclass.
 """
 
