@@ -40,12 +40,9 @@ def test_every_toml_validates_and_holds_only_sections_with_settings(path: Path) 
     data = tomllib.loads(path.read_text())
     assert data["fleet"] == FLEET
     schema = section_schema(section)
-    if schema is None:  # no settings yet (trainer, robot): the section must not appear at all
-        assert section not in data
-        assert set(data) == {"fleet", "zenoh"}
-    else:
-        cfg = load_service_config(path, section, schema)
-        assert cfg.common.fleet == FLEET
+    assert schema is not None  # every deployed service has a settings section
+    cfg = load_service_config(path, section, schema)
+    assert cfg.common.fleet == FLEET
     assert set(data) - {"fleet", "zenoh"} <= {section} and section in SECTIONS
     # Which Zenoh config it uses, and how it reaches the router.
     zenoh_table = data.get("router" if section == "router" else "zenoh")
@@ -55,6 +52,10 @@ def test_every_toml_validates_and_holds_only_sections_with_settings(path: Path) 
         assert data["router"]["listen"] == ["tls/0.0.0.0:7447"]
     else:
         assert data["zenoh"]["connect"] == ["tls/router.lab.example:7447"]
+    if section == "robot":  # a real cell, following the promoted alias, under its certificate's name
+        robot = cfg.service
+        assert (robot.backend, robot.policy, robot.robot_id) == ("ur5", "promoted", "robot-1")
+        assert zenoh_table["config_file"].endswith(f"client-{robot.robot_id}.json5")
     if section == "master":
         assert data["master"]["station"] == path.stem
         assert zenoh_table["config_file"].endswith(f"client-{path.stem}.json5")
