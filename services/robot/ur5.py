@@ -82,9 +82,8 @@ class UR5Settings:
     connect_timeout_s: float = field(default=20.0, metadata=limits(min=0.5, max=300.0))
     home_timeout_s: float = field(default=60.0, metadata=limits(min=1.0, max=600.0))
     home_tolerance_rad: float = field(default=0.01, metadata=limits(min=1e-4, max=0.2))
-    home_still_rad: float = field(
-        default=1e-4, metadata=limits(min=1e-6, max=0.01)
-    )  # moved between two reads: at rest
+    # at rest: the joints moved no more than this between two reads of fresh servo ticks
+    home_still_rad: float = field(default=1e-4, metadata=limits(min=1e-6, max=0.01))
     home_q_rad: dict[str, list[float]] = field(
         default_factory=lambda: {arm: list(q) for arm, q in HOME_Q_RAD.items()}
     )

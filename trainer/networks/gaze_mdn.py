@@ -128,14 +128,17 @@ class GazeMDN(nn.Module):
     def _error_px(self, logits: torch.Tensor, means: torch.Tensor, gaze: torch.Tensor) -> torch.Tensor:
         """Mean distance of predict()'s gaze to `gaze` (B, 2E), per eye, in px of a 256² view (the paper's
         size, whatever the profile's): how far the fovea lands from where the human looked."""
-        best = means[torch.arange(means.shape[0], device=means.device), logits.argmax(-1)].clamp(-1.0, 1.0)
+        best = self._most_weighted(logits, means)
         return ((best - gaze).reshape(-1, self.config.eyes, 2).norm(dim=-1) * 128.0).mean()
+
+    @staticmethod
+    def _most_weighted(logits: torch.Tensor, means: torch.Tensor) -> torch.Tensor:
+        """(B, D): each sample's most-weighted component mean, clamped to the image."""
+        return means[torch.arange(means.shape[0], device=means.device), logits.argmax(-1)].clamp(-1.0, 1.0)
 
     @torch.no_grad()
     def predict(self, global_view: torch.Tensor) -> torch.Tensor:
         """(B, E, 3, S, S) → (B, E, 2): the mean of each sample's most-weighted component (a fast stand-in
         for the mixture's mode), in normalised image coordinates, clamped to the image."""
         logits, means, _ = self.params(global_view)
-        best = logits.argmax(-1)  # (B,)
-        g = means[torch.arange(means.shape[0], device=means.device), best]  # (B, D)
-        return g.reshape(g.shape[0], self.config.eyes, 2).clamp(-1.0, 1.0)
+        return self._most_weighted(logits, means).reshape(means.shape[0], self.config.eyes, 2)
