@@ -167,7 +167,7 @@ PROFILES: dict[str, Profile] = {
         gaze_channels=(16, 16, 32, 32, 32),
         gaze_strides=(2, 2, 1, 1, 1),  # SpatialSoftmax over 16×16
         # the gaze MDNs' mean term (GazeMDNConfig.mean_weight), 120 demonstrations: master validation error
-        # (median, px at 256²) GraspBottle 9.8 → 5.1, GraspCap 11.1 → 6.2 (with its painted views); GraspCap
+        # (median, px at 256²) GraspBottle 9.8 → 5.1, GraspCap 15.9 → 6.2 (with its painted views); GraspCap
         # in the twin from the demonstration's hand-over, 12 trials: 3 → 7 with the MDN trained alone
         # (100: 6, 10⁴: 7), 4 with the whole-policy run v0036 (README: the spread between runs)
         gaze_mean_weight=1000.0,
