@@ -42,7 +42,7 @@ class GazeMDNConfig:
     min_std: float = 1e-2  # floor of each component's per-axis scale, normalised units (~1.3 px at 256)
     # ours, 0 = the paper's loss: + mean_weight · ‖mixture mean − gaze‖² (normalised units). With the NLL
     # alone the MDN explained the stereo-coupled y by the covariance and left its mean near the data's
-    # (cpu profile, GraspCap: predicted y spread 1.7 px against the labels' 17); see the loss.
+    # (cpu profile, GraspCap: predicted y spread 0.9 px against the labels' 17); see the loss.
     mean_weight: float = 0.0
 
     def __post_init__(self) -> None:
