@@ -165,8 +165,7 @@ class Robot(ABC):
         """Put the robot at its start: the twin resets its world from `seed`; the UR5 moves home."""
         self._require()
         self._begin_episode(seed)
-        self._last = None
-        self._seen = None
+        self._last = self._seen = None
 
     # -- the control step ----------------------------------------------------------------------------
     def observe(self) -> Observation:
