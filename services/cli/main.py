@@ -50,6 +50,7 @@ COMMANDS: tuple[Command, ...] = (
     ),
     Command("robot", "run the robot agent (MuJoCo twin or UR5)", "services.robot.cli"),
     Command("eval", "evaluate a policy in the twin", "services.robot.eval_cli", service=False),
+    Command("gap", "a policy on the master's views vs the twin's", "services.robot.gap_cli", service=False),
     Command("calibrate", "fit the master-to-robot calibration", "services.calibration.cli", service=False),
     Command("sim", "the simulated world: demo-check, render", "services.sim.cli", service=False),
     Command("kin", "UR5 forward and inverse kinematics", "services.kinematics.cli", service=False),

@@ -1,0 +1,72 @@
+"""`m2r gap --policy VERSION [--episodes N] [--json FILE] [--markdown FILE]`: the master-to-robot gap.
+
+    m2r gap --policy latest --episodes 15 --json gap.json
+
+Drives the twin along the version's validation demonstrations and runs the policy on the master's
+recorded view and on the twin's view of the same state (services/robot/gap.py): the gaze MDN's error
+and the action error on each, per subtask. Open loop and fast (about 2 s an episode on one core); what
+it shows is the visual gap alone, before closed loop compounds it.
+Exit status: 0 done; 1 the version does not verify; 2 bad usage, or no such policy or version.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", required=True, metavar="VERSION", help="v0003, 3, latest or promoted")
+    parser.add_argument("--policy-name", help="the policy (default: the only one in the registry)")
+    parser.add_argument("--episodes", type=int, default=15, help="validation episodes to drive (default 15)")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="write the per-step errors as JSON")
+    parser.add_argument("--markdown", type=Path, metavar="FILE", help="write the table")
+    parser.add_argument("--home", type=Path, help="data directory (default: $M2R_HOME, else ./var)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.common.errors import M2RError
+
+    if args.episodes < 1:
+        print("m2r gap: --episodes must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        return _run(args)
+    except M2RError as e:
+        from trainer.registry.errors import IntegrityError, SignatureError
+
+        print(f"m2r gap: {e}", file=sys.stderr)
+        return 1 if isinstance(e, IntegrityError | SignatureError) else 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from services.common.paths import m2r_home
+    from services.robot.eval_cli import _policy_name
+    from services.robot.gap import measure_gap
+    from services.robot.runtime import LoadedPolicy
+    from trainer.registry import aliases, signing, store
+
+    torch.set_num_threads(args.threads)
+    home = (args.home or m2r_home()).resolve()
+    root = store.models_root(home)
+    policy = _policy_name(root, args.policy_name)
+    version = aliases.resolve(root, policy, args.policy)
+    mv = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
+    loaded = LoadedPolicy.from_model_version(mv, subtasks=())
+    subtasks = tuple(s for s in ("GraspBottle", "GraspCap", "Rotate") if s in loaded.policy.subtasks)
+    with tqdm(total=args.episodes, desc=f"gap {version}", file=sys.stderr) as bar:
+        report = measure_gap(
+            loaded, home, episodes=args.episodes, subtasks=subtasks, progress=lambda _uid: bar.update()
+        )
+    table = report.to_markdown()
+    for path, text in ((args.json, report.to_json()), (args.markdown, table)):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text + "\n")
+    print(table)
+    return 0

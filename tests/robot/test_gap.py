@@ -1,0 +1,69 @@
+"""`m2r gap`: a policy on the master's recorded views and on the twin's views of the same demonstrated
+states, per subtask (services/robot/gap.py), on demonstrations recorded through the real ingest."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.cli.main import main as m2r_main
+from services.ingest.catalog import Catalog
+from services.robot.runtime import LoadedPolicy
+from tests.trainer.conftest import POLICY, copy_home, recorded_home  # noqa: F401 - the fixture
+from trainer.dataset.episode import load_episode
+from trainer.dataset.steps import episode_steps
+from trainer.registry import signing, store
+
+
+def test_gap_drives_the_twin_along_a_validation_demonstration_and_scores_both_views(
+    recorded_home: Path,  # noqa: F811
+    tmp_path: Path,
+    capsys,
+) -> None:
+    home = copy_home(recorded_home, tmp_path / "home")
+    train = ["train", "--data", str(home), "--profile", "smoke", "--threads", "1", "--no-progress"]
+    assert m2r_main(train) == 0
+    capsys.readouterr()
+    out = tmp_path / "gap.json"
+    code = m2r_main(["gap", "--policy", "latest", "--home", str(home), "--episodes", "3", "--json", str(out)])
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "| GraspCap |" in table and "gaze px, twin views" in table
+    report = json.loads(out.read_text())
+    mv = store.load_version(home / "models" / POLICY / "v0001", signing.trusted_keys(home / "keys"))
+    assert sorted(report["episodes"]) == sorted(mv.config["dataset"]["val_episodes"])  # its own split
+
+    # every step of every subtask of those episodes was scored, the twin on the demonstrated states
+    loaded = LoadedPolicy.from_model_version(mv)
+    with Catalog.open_readonly(home) as catalog:
+        records = [catalog.get(uid) for uid in report["episodes"]]
+    eps = [load_episode(home, r, loaded.view_size, loaded.profile) for r in records]
+    window = dict(window=loaded.wrench_window, history=loaded.wrench_history)
+    for subtask in ("GraspBottle", "GraspCap", "Rotate"):
+        n = sum(len(episode_steps(ep, subtask, rate_hz=10.0, **window)) for ep in eps)
+        steps = report["steps"][subtask]
+        assert report["subtasks"][subtask]["steps"] == n == len(steps["action_sq_master"]) > 0
+        assert np.median(steps["state_error_mm"]) < 2.0
+        assert len(steps["gaze_px_master"]) == n  # every subtask's policy has a gaze MDN
+        assert steps["gaze_px_twin"] != steps["gaze_px_master"]  # the twin's views are its own renders
+
+    # the master-view figures are the policy's own outputs on the recorded steps
+    table_ = episode_steps(eps[0], "GraspCap", rate_hz=10.0, **window)
+    std = np.asarray(loaded.policy.norm.stats[loaded.policy._stat("GraspCap", "action")].std).reshape(-1)
+    for k in (0, len(table_) - 1):
+        view = torch.from_numpy(table_.frames[table_.frame_index[k]]).float() / 255
+        act = loaded.policy.act("GraspCap", view, table_.state7[k], table_.wrench[k])
+        expected = float(np.mean(((act.action7 - table_.action7[k]) / std) ** 2))
+        assert np.isclose(report["steps"]["GraspCap"]["action_sq_master"][k], expected, rtol=1e-5)
+        gaze_px = np.linalg.norm((act.gaze - table_.gaze[k]) * 128, axis=-1).mean()
+        assert np.isclose(report["steps"]["GraspCap"]["gaze_px_master"][k], gaze_px, rtol=1e-5)
+
+
+def test_gap_refuses_bad_usage(tmp_path: Path, capsys) -> None:
+    assert m2r_main(["gap", "--policy", "latest", "--home", str(tmp_path), "--episodes", "0"]) == 2
+    assert "--episodes must be at least 1" in capsys.readouterr().err
+    assert m2r_main(["gap", "--policy", "latest", "--home", str(tmp_path)]) == 2
+    assert "no policies" in capsys.readouterr().err
