@@ -115,8 +115,7 @@ def train_policy(
             if init_from and name in init_from:
                 net.load_state_dict(init_from[name], strict=True)
             ckpt = checkpoint_root / name if checkpoint_root is not None else None
-            n_epochs = profile.epochs_for(role) if epochs is None else epochs
-            cfg = loop_config(profile, name, seed=seed, epochs=n_epochs, progress=progress)
+            cfg = loop_config(profile, name, seed=seed, epochs=epochs, progress=progress)
             result = train(net, train_set, val_set, cfg, checkpoint_dir=ckpt, model_args=_record(net))
             net.load_state_dict(result.best_state)
             networks[name], results[name] = net, result

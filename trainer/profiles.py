@@ -69,9 +69,6 @@ class Profile:
     # so the force net can tell a stroke's start from its end and a regrasp from a stroke
     wrench_history: int = 0
     force_gripper: bool = False  # ours: the force net also reads the gripper command (ForceNetConfig)
-    # ours: (role, epochs) for the networks that `epochs` leaves short of converged; an `epochs` override
-    # (get_profile, `m2r train --epochs`) sets every network's
-    role_epochs: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         if self.view_size % self.global_size or not self.fovea_size <= self.view_size:
@@ -79,10 +76,6 @@ class Profile:
                 f"profile {self.name!r}: view {self.view_size} px must be a multiple of the global view's "
                 f"{self.global_size} px and hold the {self.fovea_size} px fovea"
             )
-
-    def epochs_for(self, role: str) -> int:
-        """Epochs of a subtask's network `role` ("gaze", "local", ...)."""
-        return dict(self.role_epochs).get(role, self.epochs)
 
     def network_config(self, kind: str, *, with_wrench: bool = False):
         """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate)."""
@@ -187,11 +180,6 @@ PROFILES: dict[str, Profile] = {
         # window alone, 9/18 with a 1.6 s history, 14/18 with the history and the gripper command
         wrench_history=16,
         force_gripper=True,
-        # the local net was still improving at epoch 18 of 20 (val MSE 0.270; 0.244 at 56 of 60); with 60,
-        # on the twin's views along the validation demonstrations its mean premature closing in the middle
-        # of GraspCap fell from 1.0-1.6 to 0.35-0.6 mm a step, and GraspCap from the demonstration's
-        # hand-over went from 4 to 6 of 12 trials (README)
-        role_epochs=(("local", 60),),
         transformer_d_model=32,
         transformer_heads=4,
         transformer_layers=2,
@@ -225,9 +213,7 @@ PROFILES: dict[str, Profile] = {
 
 
 def get_profile(name: str, **overrides) -> Profile:
-    """The named profile, with fields replaced by `overrides` (e.g. epochs=5: every network's)."""
+    """The named profile, with fields replaced by `overrides` (e.g. epochs=5)."""
     if name not in PROFILES:
         raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
-    if "epochs" in overrides:
-        overrides.setdefault("role_epochs", ())
     return replace(PROFILES[name], **overrides) if overrides else PROFILES[name]

@@ -117,7 +117,6 @@ def _report(outcome, path: Path, world_size: int, as_json: bool, metric_rows) ->
         "path": str(path),
         "profile": outcome.profile.name,
         "epochs": outcome.profile.epochs,
-        "role_epochs": dict(outcome.profile.role_epochs),
         "ablation": outcome.request.ablation,
         "parent_version": outcome.parent.version if outcome.parent else "",
         "world_size": world_size,
@@ -130,11 +129,9 @@ def _report(outcome, path: Path, world_size: int, as_json: bool, metric_rows) ->
         print(json.dumps(result, indent=2))
         return
     data = result["data"]
-    roles = [f"{role} {n}" for role, n in result["role_epochs"].items()]
-    epochs = ", ".join([f"{result['epochs']} epochs", *roles])
     print(
         f"m2r train: published {result['policy']}/{result['version']} ({path})\n"
-        f"  profile {result['profile']} ({epochs}), ablation {result['ablation']}, "
+        f"  profile {result['profile']} ({result['epochs']} epochs), ablation {result['ablation']}, "
         f"{world_size} process(es), {outcome.elapsed_s:.1f} s\n"
         f"  data: {data['episodes']} episodes ({data['train_episodes']} train / {data['val_episodes']} val) "
         f"at {data['rate_hz']:g} Hz, labels {data['labels']}"

@@ -71,13 +71,3 @@ def test_train_publish_load_act(home: Path, tmp_path: Path) -> None:
         store.load_version(child_path, signing.trusted_keys(home / "keys")).provenance.parent_version
         == "v0001"
     )
-
-
-def test_a_roles_own_epochs_are_trained_and_an_epochs_override_sets_every_networks() -> None:
-    profile = get_profile("smoke", epochs=1, role_epochs=(("local", 3),))
-    assert profile.epochs_for("local") == 3 and profile.epochs_for("gaze") == 1
-    trained = train_policy({"GraspCap": data(0)["GraspCap"]}, profile, progress=False)
-    epochs = {name: len(r.history) for name, r in trained.results.items()}
-    assert epochs == {"GraspCap.gaze": 1, "GraspCap.classifier": 1, "GraspCap.global": 1, "GraspCap.local": 3}
-    assert get_profile("cpu", epochs=2).epochs_for("local") == 2  # --epochs N: every network N
-    assert set(dict(get_profile("cpu").role_epochs)) <= {"gaze", "global", "local", "classifier", "force"}

@@ -118,7 +118,7 @@ def train_classifier(
     seed_everything(seed)
     net = build_network("classifier", profile.network_config("classifier"))
     cfg = LoopConfig(
-        epochs=profile.epochs_for("classifier"),
+        epochs=profile.epochs,
         lr=profile.lr,
         weight_decay=profile.weight_decay,
         batch_size=profile.batch_size,
