@@ -12,7 +12,7 @@ from tests.conftest import REPO, free_port, m2r_command
 
 CONTRACT = [
     *("router", "master", "ingest", "shards", "dashboard", "train", "trainer", "label", "models"),
-    *("robot", "eval", "calibrate", "sim", "kin", "up"),
+    *("robot", "eval", "gap", "calibrate", "sim", "kin", "up"),
 ]
 
 
