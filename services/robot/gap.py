@@ -120,7 +120,9 @@ def measure_gap(
     control_hz: float = 10.0,
     progress: Callable[[str], None] | None = None,
 ) -> GapReport:
-    """`loaded`: a services.robot.runtime.LoadedPolicy holding every subtask of the task."""
+    """`loaded`: a services.robot.runtime.LoadedPolicy holding `subtasks`. The twin steps one control
+    period per recorded step, at the rate the version's steps were cut at (its config; else
+    `control_hz`)."""
     from services.ingest.catalog import Catalog
     from services.robot.evaluate import validation_starts
     from services.robot.robot import Command
@@ -144,7 +146,7 @@ def measure_gap(
     std = {s: _action_std(policy, s) for s in subtasks}
     for record in records:
         ep = load_episode(Path(home), record, loaded.view_size, loaded.profile)
-        with TwinRobot(record.bottle.upper(), control_hz=control_hz) as robot:
+        with TwinRobot(record.bottle.upper(), control_hz=rate_hz) as robot:
             robot.begin_episode(int(record.seed))
             for subtask in SUBTASKS:  # every subtask is driven, so the scene is the demonstration's
                 table = episode_steps(
