@@ -67,19 +67,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    from services.common.errors import M2RError
-
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.trials < 1:
         print("m2r eval: --trials must be at least 1", file=sys.stderr)
         return 2
+    return run_guarded("eval", _run, args)
+
+
+def run_guarded(command: str, fn, args: argparse.Namespace) -> int:
+    """`fn(args)`, an M2RError printed as `m2r COMMAND: …` → 1 when the version does not verify, else 2."""
+    from services.common.errors import M2RError
+
     try:
-        return _run(args)
+        return fn(args)
     except M2RError as e:
         from trainer.registry.errors import IntegrityError, SignatureError
 
-        print(f"m2r eval: {e}", file=sys.stderr)
+        print(f"m2r {command}: {e}", file=sys.stderr)
         return 1 if isinstance(e, IntegrityError | SignatureError) else 2
+
+
+def load_selected_version(args: argparse.Namespace):
+    """(home, policy, version, its verified ModelVersion) for --home, --policy-name and --policy."""
+    from services.common.paths import m2r_home
+    from trainer.registry import aliases, signing, store
+
+    home = (args.home or m2r_home()).resolve()
+    root = store.models_root(home)
+    policy = _policy_name(root, args.policy_name)
+    version = aliases.resolve(root, policy, args.policy)
+    mv = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
+    return home, policy, version, mv
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -89,19 +107,13 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.common.config import load_service_config
-    from services.common.paths import m2r_home
     from services.robot import evaluate as E
     from services.robot.runtime import LoadedPolicy
     from services.robot.settings import RobotSettings
-    from trainer.registry import aliases, signing, store
 
     torch.set_num_threads(args.threads)
     settings = load_service_config(args.config, "robot", RobotSettings).service
-    home = (args.home or m2r_home()).resolve()
-    root = store.models_root(home)
-    policy = _policy_name(root, args.policy_name)
-    version = aliases.resolve(root, policy, args.policy)
-    mv = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
+    home, policy, version, mv = load_selected_version(args)
     config_subtasks = E.EvalConfig(until=args.until, handoff=args.handoff).subtasks
     loaded = LoadedPolicy.from_model_version(mv, subtasks=config_subtasks)
     if args.ablation is not None and args.ablation != loaded.ablation:

@@ -42,7 +42,7 @@ class SubtaskGap:
     same_route: list[bool] = field(default_factory=list)
     state_error_mm: list[float] = field(default_factory=list)  # twin vs demonstration, acting arm
 
-    def summary(self) -> dict[str, float]:
+    def summary(self) -> dict[str, float | None]:
         def med(xs):
             return float(np.median(xs)) if xs else None
 
@@ -56,10 +56,8 @@ class SubtaskGap:
             "steps": len(self.action_sq_master),
             "gaze_px_master_median": med(self.gaze_px_master),
             "gaze_px_twin_median": med(self.gaze_px_twin),
-            "gaze_px_master_p90": float(np.percentile(self.gaze_px_master, 90))
-            if self.gaze_px_master
-            else 0.0,
-            "gaze_px_twin_p90": float(np.percentile(self.gaze_px_twin, 90)) if self.gaze_px_twin else 0.0,
+            "gaze_px_master_p90": p90(self.gaze_px_master),
+            "gaze_px_twin_p90": p90(self.gaze_px_twin),
             "action_mse_master": mean(self.action_sq_master),
             "action_mse_twin": mean(self.action_sq_twin),
             "same_route": mean(self.same_route),

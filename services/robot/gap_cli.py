@@ -27,38 +27,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.common.errors import M2RError
+    from services.robot.eval_cli import run_guarded
 
     if args.episodes < 1:
         print("m2r gap: --episodes must be at least 1", file=sys.stderr)
         return 2
-    try:
-        return _run(args)
-    except M2RError as e:
-        from trainer.registry.errors import IntegrityError, SignatureError
-
-        print(f"m2r gap: {e}", file=sys.stderr)
-        return 1 if isinstance(e, IntegrityError | SignatureError) else 2
+    return run_guarded("gap", _run, args)
 
 
 def _run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from services.common.paths import m2r_home
-    from services.robot.eval_cli import _policy_name
+    from services.robot.eval_cli import load_selected_version
     from services.robot.gap import measure_gap
     from services.robot.runtime import LoadedPolicy
-    from trainer.registry import aliases, signing, store
+    from services.robot.transitions import SUBTASKS
 
     torch.set_num_threads(args.threads)
-    home = (args.home or m2r_home()).resolve()
-    root = store.models_root(home)
-    policy = _policy_name(root, args.policy_name)
-    version = aliases.resolve(root, policy, args.policy)
-    mv = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
+    home, _policy, version, mv = load_selected_version(args)
     loaded = LoadedPolicy.from_model_version(mv, subtasks=())
-    subtasks = tuple(s for s in ("GraspBottle", "GraspCap", "Rotate") if s in loaded.policy.subtasks)
+    subtasks = tuple(s for s in SUBTASKS if s in loaded.policy.subtasks)
     with tqdm(total=args.episodes, desc=f"gap {version}", file=sys.stderr) as bar:
         report = measure_gap(
             loaded, home, episodes=args.episodes, subtasks=subtasks, progress=lambda _uid: bar.update()
