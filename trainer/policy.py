@@ -53,6 +53,7 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
         },
         "wrench_window": profile.wrench_window,
         "wrench_history": profile.wrench_history,
+        "arm_mask": profile.arm_mask.to_config(),
         "profile": profile.name,
     }
 

@@ -17,7 +17,9 @@ the scene at the cap, 0.74 m from the eyes).
 Every profile leaves the demonstrator's waits out, trains the nets that read the state on noisy states
 with corrective targets, and trains the gaze MDN on views with random rectangles painted over them, so that
 it finds the target and not the (human) hands (trainer.dataset.augment; ours, not the paper's). The cpu
-and smoke profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
+profile paints both arms out of GraspCap's and Rotate's views by their kinematics, in training and on the
+robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there. The cpu and smoke
+profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 `network_config(kind)` turns a profile into a network's config dataclass.
 """
@@ -27,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from services.common.errors import ConfigError
+from trainer.dataset.arm_mask import ArmMask
 from trainer.dataset.augment import GazeViews, IdleSteps, StateNoise
 from trainer.networks.classifier import ClassifierConfig
 from trainer.networks.force_net import ForceNetConfig, WrenchTransformerConfig
@@ -69,6 +72,9 @@ class Profile:
     # so the force net can tell a stroke's start from its end and a regrasp from a stroke
     wrench_history: int = 0
     force_gripper: bool = False  # ours: the force net also reads the gripper command (ForceNetConfig)
+    # ours: the subtasks whose views have both arms painted out by their kinematics, in training and on the
+    # robot alike (trainer.dataset.arm_mask); none by default
+    arm_mask: ArmMask = field(default_factory=ArmMask)
 
     def __post_init__(self) -> None:
         if self.view_size % self.global_size or not self.fovea_size <= self.view_size:
@@ -180,6 +186,9 @@ PROFILES: dict[str, Profile] = {
         # window alone, 9/18 with a 1.6 s history, 14/18 with the history and the gripper command
         wrench_history=16,
         force_gripper=True,
+        # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:
+        # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask)
+        arm_mask=ArmMask(subtasks=("GraspCap", "Rotate")),
         transformer_d_model=32,
         transformer_heads=4,
         transformer_layers=2,

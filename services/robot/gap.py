@@ -148,7 +148,12 @@ def measure_gap(
             robot.begin_episode(int(record.seed))
             for subtask in SUBTASKS:  # every subtask is driven, so the scene is the demonstration's
                 table = episode_steps(
-                    ep, subtask, rate_hz=rate_hz, window=loaded.wrench_window, history=loaded.wrench_history
+                    ep,
+                    subtask,
+                    rate_hz=rate_hz,
+                    window=loaded.wrench_window,
+                    history=loaded.wrench_history,
+                    arm_mask=loaded.arm_mask,
                 )
                 if table is None:
                     continue
@@ -157,7 +162,7 @@ def measure_gap(
                 obs = robot.observe()
                 for k in range(len(table)):
                     if gap is not None:
-                        _one_step(policy, subtask, table, k, obs, arm, std[subtask], loaded.view_size, gap)
+                        _one_step(policy, subtask, table, k, obs, arm, std[subtask], loaded, gap)
                     target = table.state7[min(k + 1, len(table) - 1)]
                     robot.act(Command({arm: target}))
                     obs = robot.observe()
@@ -170,13 +175,14 @@ def _action_std(policy, subtask: str) -> np.ndarray:
     return np.asarray(policy.norm.stats[policy._stat(subtask, "action")].std, dtype=np.float64).reshape(-1)
 
 
-def _one_step(policy, subtask, table, k, obs, arm, std, view_size, gap: SubtaskGap) -> None:
+def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap) -> None:
     from services.robot.runtime import view_tensor
 
     master_view = torch.from_numpy(table.frames[table.frame_index[k]]).to(torch.float32) / 255.0
     wrench = table.wrench[k] if table.wrench.size else None
     on_master = policy.act(subtask, master_view, table.state7[k], wrench)
-    on_twin = policy.act(subtask, view_tensor(obs, view_size), table.state7[k], wrench)
+    twin_view = view_tensor(obs, loaded.view_size, arm_mask=loaded.mask_for(subtask))
+    on_twin = policy.act(subtask, twin_view, table.state7[k], wrench)
     demo = table.action7[k]
     gap.action_sq_master.append(float(np.mean(((on_master.action7 - demo) / std) ** 2)))
     gap.action_sq_twin.append(float(np.mean(((on_twin.action7 - demo) / std) ** 2)))

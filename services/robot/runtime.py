@@ -7,7 +7,8 @@ One control step, in order:
     checks       protective stop → hold and end the episode; an observation older than
                  max_observation_age_s → hold ("stale_observation")
     views        each eye JPEG-encoded and decoded to the version's global size exactly as the training
-                 data was (master agent: JPEG q90; trainer.dataset.episode.decode_view), as floats in [0, 1]
+                 data was (master agent: JPEG q90; trainer.dataset.episode.decode_view), the arms painted
+                 out where the version's profile masks them (trainer.dataset.arm_mask), floats in [0, 1]
     inference    trainer.policy.Policy.act(subtask, views, state7 of the acting arm, F/T rows of
                  WrenchInput): per the version's routing, gaze MDN → fovea crops → GraspBottle: global
                  net; GraspCap: the classifier picks the global or local net each step; Rotate: the force
@@ -36,7 +37,7 @@ import numpy as np
 
 from services.kinematics.state import apply_action7
 from services.robot import safety
-from services.robot.robot import EYES, Command, Observation, Robot, Sent
+from services.robot.robot import ARMS, EYES, Command, Observation, Robot, Sent
 from services.robot.transitions import ACTING_ARM, SUBTASKS, SubtaskTracker, Transition, TransitionRule
 
 log = logging.getLogger("m2r.robot.runtime")
@@ -57,6 +58,7 @@ class LoadedPolicy:
     arms: dict[str, str]  # subtask → acting arm
     model_version: object = field(repr=False, default=None)  # trainer.registry.store.ModelVersion
     wrench_history: int = 0  # control periods of mean F/T before the raw window (trainer.profiles)
+    arm_mask: object = None  # trainer.dataset.arm_mask.ArmMask the version's views were masked with
 
     @classmethod
     def from_model_version(
@@ -65,6 +67,7 @@ class LoadedPolicy:
         """Build the networks of a loaded ModelVersion (ConfigError/RegistryError when it cannot run
         `subtasks`: a version trained with `m2r train --subtask GraspBottle` runs GraspBottle only)."""
         from services.common.errors import ConfigError
+        from trainer.dataset.arm_mask import ArmMask
         from trainer.policy import Policy
 
         policy = Policy(mv, device=device)
@@ -83,7 +86,13 @@ class LoadedPolicy:
             arms={s: spec.get("arm", ACTING_ARM[s]) for s, spec in policy.subtasks.items()},
             model_version=mv,
             wrench_history=int(config.get("wrench_history", 0)),
+            arm_mask=ArmMask.from_config(config.get("arm_mask")),
         )
+
+    def mask_for(self, subtask: str):
+        """The arm mask the version's `subtask` views go through, None when they are not masked."""
+        mask = self.arm_mask
+        return mask if mask is not None and mask.applies_to(subtask) else None
 
 
 @dataclass
@@ -153,8 +162,9 @@ class WrenchInput:
         return np.concatenate([np.stack(self._past), raw])
 
 
-def view_tensor(obs: Observation, size: int, quality: int = JPEG_QUALITY):
-    """(E, 3, size, size) float32 in [0, 1]: each eye through JPEG and the training decoder."""
+def view_tensor(obs: Observation, size: int, quality: int = JPEG_QUALITY, arm_mask=None):
+    """(E, 3, size, size) float32 in [0, 1]: each eye through JPEG and the training decoder, then, with an
+    `arm_mask` (trainer.dataset.arm_mask.ArmMask), the arms painted out at the observed joint angles."""
     import simplejpeg
     import torch
 
@@ -164,6 +174,10 @@ def view_tensor(obs: Observation, size: int, quality: int = JPEG_QUALITY):
     for i, eye in enumerate(EYES):
         rgb = np.ascontiguousarray(obs.views[eye])
         out[i] = decode_view(simplejpeg.encode_jpeg(rgb, quality=quality, colorspace="RGB"), size)
+    if arm_mask is not None:
+        q = np.stack([obs.q_rad[arm] for arm in ARMS])[None]
+        state7 = np.stack([obs.state7[arm] for arm in ARMS])[None]
+        out = arm_mask.apply(out[None], q, state7)[0]
     return torch.from_numpy(out).float().div_(255.0)
 
 
@@ -273,7 +287,7 @@ class PolicyRuntime:
                 sent = robot.hold("stale_observation")
             else:
                 arm = policy.arms.get(subtask, ACTING_ARM[subtask])
-                views = view_tensor(obs, policy.view_size)
+                views = view_tensor(obs, policy.view_size, arm_mask=policy.mask_for(subtask))
                 window = wrench_input(obs.wrench)
                 t1 = time.perf_counter_ns()
                 action = policy.policy.act(subtask, views, obs.state7[arm], window)

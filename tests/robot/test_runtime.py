@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from services.kinematics.rotations import matrix_from_rpy, rpy_from_matrix
 from services.robot.runtime import PolicyRuntime
@@ -226,3 +227,36 @@ def test_every_ablation_runs_its_own_route(tmp_path, ablation: str, routes: dict
             arm = loaded.arms[subtask]
             action = loaded.policy.act(subtask, views, obs.state7[arm], wrench_input(obs.wrench))
             assert action.route in expected and action.action7.shape == (7,)
+
+
+def test_a_masked_version_sees_the_twin_with_its_arms_painted_out(home) -> None:
+    """The version's arm mask (trainer.dataset.arm_mask) travels in its config; the runtime paints the
+    views of the subtasks it names at the observed joint angles, as the training data was painted."""
+    from services.robot.runtime import LoadedPolicy, view_tensor
+    from services.robot.twin import TwinRobot
+    from tests.robot.conftest import smoke_version
+    from trainer.dataset.arm_mask import ArmMask
+    from trainer.profiles import get_profile
+    from trainer.registry import signing, store
+
+    mask = ArmMask(subtasks=("GraspBottle",))  # the first subtask, so that untrained networks get there
+    path = smoke_version(home, profile=get_profile("smoke", arm_mask=mask))
+    loaded = LoadedPolicy.from_model_version(store.load_version(path, signing.trusted_keys(home / "keys")))
+    assert loaded.arm_mask == mask
+    assert loaded.mask_for("GraspBottle") == mask and loaded.mask_for("GraspCap") is None
+    seen = []
+    act = loaded.policy.act
+    loaded.policy.act = lambda subtask, views, *a: seen.append(views.clone()) or act(subtask, views, *a)
+    steps = []
+    rule = TransitionRule(budget_s={"GraspBottle": 0.3, "GraspCap": 0.3, "Rotate": 0.3})
+    with TwinRobot("A") as robot:
+        robot.begin_episode(5)
+        PolicyRuntime(robot, loaded, rule=rule).run_episode(on_step=steps.append)
+    assert len(seen) == len(steps) == 3
+    for views, step in zip(seen, steps, strict=True):
+        obs = step.observation
+        assert torch.equal(views, view_tensor(obs, loaded.view_size, arm_mask=mask))
+        plain = view_tensor(obs, loaded.view_size)
+        painted = (views != plain).any(dim=1)  # (E, S, S)
+        assert painted.any()  # the arms are in view at the start
+        assert torch.allclose(views.permute(0, 2, 3, 1)[painted], torch.tensor(mask.grey / 255.0))

@@ -50,6 +50,7 @@ def synthetic_streams(*, gaze_gap_s: tuple[float, float] | None = None) -> Episo
         frames=frames,
         joints_t_ns=j_t,
         state7=state,
+        q_rad=np.zeros((len(j_t), 2, 6)),
         local_truth=truth,
         gaze_t_ns=g_t,
         gaze=np.zeros((len(g_t), 2, 2), np.float32),

@@ -221,7 +221,8 @@ def build_corpus(
         split = "val" if uid in val_set else "train"
         for subtask, spec in specs.items():
             table = episode_steps(streams[uid], subtask, rate_hz=rate_hz, window=profile.wrench_window,
-                                  history=profile.wrench_history, max_age_s=max_age_s)  # fmt: skip
+                                  history=profile.wrench_history, max_age_s=max_age_s,
+                                  arm_mask=profile.arm_mask)  # fmt: skip
             if table is None or not len(table):
                 notes.append(f"{uid}: no {subtask} steps")
                 continue

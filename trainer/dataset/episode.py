@@ -35,8 +35,9 @@ from trainer import batch as K
 
 log = logging.getLogger("m2r.trainer.dataset")
 
-# /2: state7 angles of the turned state frame (kinematics.state); /3: frames at the profile's view_size
-CACHE_FORMAT = "m2r.episode-cache/3"
+# /2: state7 angles of the turned state frame (kinematics.state); /3: frames at the profile's view_size;
+# /4: the encoders' joint angles (for the arm mask, trainer.dataset.arm_mask)
+CACHE_FORMAT = "m2r.episode-cache/4"
 CACHE_DIR = "cache"
 ARMS = ("left", "right")  # index 0 / 1 of EpisodeStreams.state7
 SUBTASK_NAMES: dict[int, str] = {
@@ -62,6 +63,7 @@ class EpisodeStreams:
     frames: np.ndarray  # (S, E, 3, G, G) uint8, RGB, eyes in trainer.batch.EYES order
     joints_t_ns: np.ndarray  # (J,) int64
     state7: np.ndarray  # (J, 2, 7) float64: calibrated tip state of [left, right] (state7_from_tip)
+    q_rad: np.ndarray  # (J, 2, 6) float64: the encoders' joint angles of [left, right]
     local_truth: np.ndarray  # (J,) int8: 1 local, 0 global (sim_truth.local_action), NO_TRUTH when absent
     gaze_t_ns: np.ndarray  # (Z,) int64, valid samples only
     gaze: np.ndarray  # (Z, E, 2) float32, normalised image coordinates of the global view (trainer.batch)
@@ -136,14 +138,19 @@ def read_episode(path: Path, episode_uid: str, sha256: str, view_size: int) -> E
     j_t = np.array([m.header.capture_mono_ns for m in joints], dtype=np.int64)
     tips = np.empty((len(joints), 2, 4, 4))
     grips = np.empty((len(joints), 2))
+    q_rad = np.empty((len(joints), 2, 6))
     truth = np.full(len(joints), NO_TRUTH, dtype=np.int8)
     for i, m in enumerate(joints):
         for a, arm_name in enumerate(ARMS):
             arm = getattr(m, arm_name)
             if not arm.HasField("calibrated_tip"):
                 raise DatasetError(f"{path}: joints seq {m.header.seq} has no calibrated_tip for {arm_name}")
+            if len(arm.encoder_rad) != 6:
+                n = len(arm.encoder_rad)
+                raise DatasetError(f"{path}: joints seq {m.header.seq}: {n} {arm_name} encoder angles, not 6")
             tips[i, a] = matrix_from_pose_msg(arm.calibrated_tip)
             grips[i, a] = arm.gripper_m
+            q_rad[i, a] = arm.encoder_rad
         if m.HasField("sim_truth"):
             truth[i] = 1 if m.sim_truth.local_action else 0
     try:
@@ -212,6 +219,7 @@ def read_episode(path: Path, episode_uid: str, sha256: str, view_size: int) -> E
         frames=frames[order[1]],
         joints_t_ns=j_t[order[0]],
         state7=state7[order[0]],
+        q_rad=q_rad[order[0]],
         local_truth=truth[order[0]],
         gaze_t_ns=g_t[order[2]],
         gaze=gaze[order[2]],
@@ -225,8 +233,8 @@ def read_episode(path: Path, episode_uid: str, sha256: str, view_size: int) -> E
 # -- the cache ---------------------------------------------------------------------------------------------
 
 _ARRAYS = (
-    "frames_t_ns", "frames", "joints_t_ns", "state7", "local_truth", "gaze_t_ns", "gaze", "wrench_t_ns",
-    "wrench",
+    "frames_t_ns", "frames", "joints_t_ns", "state7", "q_rad", "local_truth", "gaze_t_ns", "gaze",
+    "wrench_t_ns", "wrench",
 )  # fmt: skip
 
 

@@ -1,15 +1,16 @@
 """Aligning an episode's streams at the control rate: one step per 1/rate_hz inside a subtask's span.
 
 Step k of a subtask is the instant t_k = span_start + k / rate_hz (span_start: the pedal event that began
-the subtask). At each instant every stream contributes its latest sample at or before t_k (capture clock):
-the stereo frame, the latest valid gaze, the joint state (the acting arm's calibrated 7-D state), and the
-F/T window (both arms, 12 channels): `history` rows, the mean wrench of each of the last `history`
-control periods (oldest first; a period without a sample takes the latest sample before its end), then the
-last `window` raw samples; both padded with the first sample at the episode start. The raw samples show
-contact (32 ms at 500 Hz); the history shows where in a stroke or regrasp the hand is (1.6 s at 16 rows).
-The target is action7(state(t_k), state(t_k + 1/rate_hz)), so a step exists only when its successor
-instant is still inside the span. Instants before every stream has a sample, or where a
-stream's latest sample is older than `max_age_s` (a hole in a recovered shard), are left out and counted.
+the subtask). At each instant every stream contributes its latest sample at or before t_k (capture
+clock): the stereo frame (its arms painted out when the profile masks them), the latest valid gaze, the
+joint state (the acting arm's calibrated 7-D state), and the F/T window (both arms, 12 channels):
+`history` rows, the mean wrench of each of the last `history` control periods (oldest first; a period
+without a sample takes the latest sample before its end), then the last `window` raw samples; both padded
+with the first sample at the episode start. The raw samples show contact (32 ms at 500 Hz); the history
+shows where in a stroke or regrasp the hand is (1.6 s at 16 rows). The target is action7(state(t_k),
+state(t_k + 1/rate_hz)), so a step exists only when its successor instant is still inside the span.
+Instants before every stream has a sample, or where a stream's latest sample is older than `max_age_s` (a
+hole in a recovered shard), are left out and counted.
 
 Steps keep their order; a step's index in its episode's table is what label files and `m2r label mark
 --switch-step` refer to (see trainer.labels.store).
@@ -22,6 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from services.kinematics.state import action7
+from trainer.dataset.arm_mask import ArmMask
 from trainer.dataset.episode import NO_TRUTH, EpisodeStreams
 from trainer.policy_spec import ARMS
 
@@ -100,8 +102,11 @@ def episode_steps(
     window: int,
     history: int = 0,
     max_age_s: float = 0.5,
+    arm_mask: ArmMask | None = None,
 ) -> StepTable | None:
-    """The subtask's steps of one episode, or None when the episode has no such span."""
+    """The subtask's steps of one episode, or None when the episode has no such span. With an `arm_mask`
+    that applies to the subtask, its frames have the arms painted out at the joint sample at or before each
+    frame's capture (trainer.dataset.arm_mask)."""
     span = ep.spans().get(subtask)
     if span is None:
         return None
@@ -120,6 +125,10 @@ def episode_steps(
     arm = ARM_INDEX[ARMS[subtask]]
     state = ep.state7[j, arm]
     used, frame_index = np.unique(f, return_inverse=True)
+    frames = ep.frames[used]
+    if arm_mask is not None and arm_mask.applies_to(subtask) and len(used):
+        at = np.maximum(_latest(ep.joints_t_ns, ep.frames_t_ns[used]), 0)
+        frames = arm_mask.apply(frames, ep.q_rad[at], ep.state7[at])
     win = np.maximum(w[:, None] + np.arange(-window + 1, 1)[None, :], 0)  # (N, T)
     wrench = ep.wrench[win].astype(np.float32)
     if history:
@@ -133,7 +142,7 @@ def episode_steps(
         episode=np.zeros(n, dtype=np.int32),
         step=np.arange(n, dtype=np.int32),
         t_ns=t,
-        frames=ep.frames[used],
+        frames=frames,
         frame_index=frame_index.astype(np.int64).reshape(n),
         gaze=ep.gaze[g].astype(np.float32),
         state7=state,
