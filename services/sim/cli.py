@@ -2,7 +2,7 @@
 
     m2r sim demo-check --bottle A --episodes 50 --seed 0 [--variant master|robot] [--no-ft-adaptation]
                        [--no-calibration] [--json]
-    m2r sim render --variant master|robot [--bottle A] [--seed 0] [--at-s 8.0] [--full] --out FILE.png
+    m2r sim render --variant master|robot [--bottle A] [--seed 0] [--at-s 8.0] [--full|--mask] --out FILE.png
 
 Only the standard library is imported here; MuJoCo and numpy load inside run().
 """
@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     render.add_argument("--at-s", type=float, default=8.0, help="demonstration time to show (s)")
     render.add_argument(
         "--full", action="store_true", help="full 1280×720 frames instead of the 256×256 crops"
+    )
+    render.add_argument(
+        "--mask", action="store_true", help="paint both arms out, as the cpu profile's GraspCap views are"
     )
     render.add_argument("--out", required=True, help="PNG file to write")
 
@@ -81,6 +84,9 @@ def _demo_check(args: argparse.Namespace) -> int:
 def _render(args: argparse.Namespace) -> int:
     from services.sim.picture import render_picture
 
-    path = render_picture(args.variant, args.bottle, args.seed, args.at_s, args.full, args.out)
+    if args.mask and args.full:
+        print("m2r sim render: --mask paints the 256×256 global views; leave out --full", file=sys.stderr)
+        return 2
+    path = render_picture(args.variant, args.bottle, args.seed, args.at_s, args.full, args.out, args.mask)
     print(path)
     return 0

@@ -12,12 +12,14 @@ from services.sim.samples import JointSample, StereoSample
 
 
 def stereo_at(
-    variant: str, bottle: str, seed: int, at_s: float, full: bool = False
+    variant: str, bottle: str, seed: int, at_s: float, full: bool = False, mask: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Both eyes' images at time at_s of the demonstration of `seed`.
 
     The master variant shows the master rig with the demonstrator's hands. The robot variant shows the twin
-    in the same configuration (the true joint angles of that moment), without the hands.
+    in the same configuration (the true joint angles of that moment), without the hands. `mask`: both arms
+    painted out as the cpu profile's GraspCap views are (trainer.dataset.arm_mask; the master's from its
+    encoders, the tip where a calibration puts it: the true one).
     """
     with SimRig(RigConfig(bottle=bottle, render=variant == "master", full_frame=full, stereo_hz=10.0)) as rig:
         last_stereo, q = None, {}
@@ -29,8 +31,26 @@ def stereo_at(
             if rig.world.time_s >= at_s and len(q) == 2 and (variant != "master" or last_stereo is not None):
                 break
         if variant == "master":
-            return last_stereo.left_rgb, last_stereo.right_rgb
-        return _robot_view(rig, bottle, q, full)
+            views = last_stereo.left_rgb, last_stereo.right_rgb
+            seen_q = {arm: rig.encoders(arm) for arm in q}
+        else:
+            views, seen_q = _robot_view(rig, bottle, q, full), q
+        return _masked(views, seen_q, q) if mask else views
+
+
+def _masked(views, seen_q: dict[str, np.ndarray], true_q: dict[str, np.ndarray]):
+    from services.kinematics.fk import fk_tip
+    from services.kinematics.state import state7_from_tip
+    from services.sim.layout import ARMS
+    from trainer.dataset.arm_mask import ArmMask
+
+    if views[0].shape[:2] != (256, 256):
+        raise ValueError("the arm mask paints the 256×256 global views, not the full frames")
+    q = np.stack([seen_q[arm] for arm in ARMS])[None]
+    tip = state7_from_tip(fk_tip(np.stack([true_q[arm] for arm in ARMS])), np.zeros(len(ARMS)))[None]
+    frames = np.stack(views).transpose(0, 3, 1, 2)[None]
+    out = ArmMask().apply(frames, q, tip)[0].transpose(0, 2, 3, 1)
+    return out[0], out[1]
 
 
 def _robot_view(
@@ -54,8 +74,10 @@ def _robot_view(
         renderer.close()
 
 
-def render_picture(variant: str, bottle: str, seed: int, at_s: float, full: bool, out: str) -> Path:
-    left, right = stereo_at(variant, bottle, seed, at_s, full)
+def render_picture(
+    variant: str, bottle: str, seed: int, at_s: float, full: bool, out: str, mask: bool = False
+) -> Path:
+    left, right = stereo_at(variant, bottle, seed, at_s, full, mask)
     gap = np.full((left.shape[0], 4, 3), 255, np.uint8)
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -54,6 +54,19 @@ def test_cli_render_writes_a_side_by_side_stereo_png(tmp_path) -> None:
     assert img.shape == (256, 2 * 256 + 4, 3)
 
 
+def test_cli_render_paints_the_arms_out_of_both_variants_alike(tmp_path) -> None:
+    pictures = {}
+    for variant in ("master", "robot"):
+        out = tmp_path / f"{variant}.png"
+        args = ["sim", "render", "--variant", variant, "--at-s", "7.5", "--mask", "--out", str(out)]
+        assert main(args) == 0
+        pictures[variant] = cv2.imread(str(out)).astype(int)
+    # the hands are painted out (a sliver of the right thumb's tip stays: 0.1 % of the view)
+    assert _skin_pixels(pictures["master"][..., ::-1].astype(np.uint8)) < 200
+    assert np.abs(pictures["master"] - pictures["robot"]).mean() < 1.0  # grey levels: alike
+    assert main(["sim", "render", "--full", "--mask", "--out", str(tmp_path / "x.png")]) == 2
+
+
 def test_cli_demo_check_prints_per_subtask_and_cumulative_success(capsys) -> None:
     assert main(["sim", "demo-check", "--bottle", "B", "--episodes", "1", "--seed", "3", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)

@@ -34,7 +34,8 @@ from services.sim.layout import ARMS, Layout
 # The operator's hand around the master's handle and the forearm behind it, in the flange frame
 # (z along the tool; services.sim.human_mjcf builds them): (from, to, radius), metres. The hand reaches
 # 4-6 cm from the handle's axis between 4 cm above the flange and the F/T sensor; the forearm runs
-# 27 cm back and up from the wrist.
+# 27 cm back and up from the wrist. The thumb's tip reaches a little further (a sliver of it shows: 0.1 %
+# of the view, tests/sim/test_render_cli.py), which is left as the versions were trained.
 _CHUNK = 64  # frames rasterised at once
 _RIM = np.stack([np.cos(t := np.linspace(0.0, 2 * np.pi, 24, endpoint=False)), np.sin(t)], axis=-1)
 _SHIFT = 4  # OpenCV's fractional bits: 1/16 px
