@@ -177,3 +177,22 @@ def test_steps_mask_the_frames_of_the_masked_subtasks_at_the_frames_joint_angles
         expected = MASK.pixels(ep.q_rad[at[k]][None], ep.state7[at[k]][None], 32)[0]
         assert ((cap.frames[cap.frame_index[k]] == MASK.grey).all(axis=1) == expected).all()
     assert not np.array_equal(cap.frames[0], cap.frames[-1])  # the mask moved with the arm
+
+
+def test_a_capsule_reaching_behind_the_eyes_is_cut_at_the_near_plane(recwarn) -> None:
+    from services.sim.camera import StereoCamera
+    from services.sim.layout import Layout
+    from trainer.dataset.arm_mask import rasterise
+
+    cam = StereoCamera.from_layout(Layout())
+    pose, k = cam.world_from_cv["left"], cam.intrinsics["left"]
+    ray = pose[:3, :3] @ np.array([(128 - k.cx_px) / k.fx_px, (128 - k.cy_px) / k.fy_px, 1.0])
+    eye, forward = pose[:3, 3], ray / np.linalg.norm(ray)  # the ray through the middle of the view
+    ahead = eye + 0.7 * forward
+    a = np.array([[ahead, eye + 0.7 * forward, eye - 0.5 * forward]])  # (1, K=3, 3)
+    b = np.array([[ahead + 0.01, eye - 0.3 * forward, eye - 0.2 * forward]])
+    masks = [rasterise(a[:, [k]], b[:, [k]], np.array([0.02]), 64, cam)[0, 0] for k in range(3)]
+    assert masks[0][28:36, 28:36].any()  # in front: a small disc at the centre
+    assert masks[1].mean() > 0.3  # from the centre to behind the eye: it fills much of the view
+    assert not masks[2].any()  # wholly behind: nothing
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]

@@ -39,6 +39,7 @@ from services.sim.layout import ARMS, Layout
 _CHUNK = 64  # frames rasterised at once
 _RIM = np.stack([np.cos(t := np.linspace(0.0, 2 * np.pi, 24, endpoint=False)), np.sin(t)], axis=-1)
 _SHIFT = 4  # OpenCV's fractional bits: 1/16 px
+_NEAR_M = 0.02  # the eyes' near plane
 _SUBPIXEL = 1 << _SHIFT
 
 HAND_CAPSULES_M = (
@@ -180,15 +181,28 @@ def rasterise(a: np.ndarray, b: np.ndarray, radius_m: np.ndarray, size: int, cam
     out = np.zeros((a.shape[0], len(EYES), size, size), dtype=np.uint8)
     for e, eye in enumerate(EYES):
         pose, k = cam.world_from_cv[eye], cam.intrinsics[eye]
-        depth = np.stack([(p - pose[:3, 3]) @ pose[:3, 2] for p in (a, b)], axis=2)  # (N, K, 2)
-        centres = np.stack([cam.project(eye, p) for p in (a, b)], axis=2)  # (N, K, 2, 2)
-        radii = k.fx_px * radius_m[:, None] / np.maximum(depth, 1e-3)  # (N, K, 2)
+        ends = np.stack([a, b], axis=2)  # (N, K, 2, 3)
+        depth = (ends - pose[:3, 3]) @ pose[:3, 2]  # (N, K, 2)
+        # A capsule reaching behind the eye is cut at the near plane; one wholly behind it is not drawn.
+        drawn = (depth >= _NEAR_M).any(axis=2)
+        for end, other in ((0, 1), (1, 0)):
+            behind = depth[..., end] < _NEAR_M
+            f = np.where(
+                behind,
+                (_NEAR_M - depth[..., end])
+                / np.where(behind & drawn, depth[..., other] - depth[..., end], 1.0),
+                0.0,
+            )
+            ends[..., end, :] += f[..., None] * (ends[..., other, :] - ends[..., end, :])
+            depth[..., end] = np.where(behind & drawn, _NEAR_M, depth[..., end])
+        centres = cam.project(eye, ends)  # (N, K, 2, 2)
+        radii = k.fx_px * radius_m[:, None] / np.maximum(depth, _NEAR_M)  # (N, K, 2)
         rims = centres[..., None, :] + radii[..., None, None] * _RIM  # (N, K, 2, R, 2)
         # OpenCV's pixel (i, j) has its centre at (i, j); ours at (i + 0.5, j + 0.5). Fixed point: 4 bits.
-        fixed = np.round((rims * scale - 0.5) * _SUBPIXEL).reshape(*rims.shape[:2], -1, 2).astype(np.int32)
-        front = (depth > 1e-3).all(axis=2)  # nothing of an arm is behind the eyes
+        fixed = np.nan_to_num((rims * scale - 0.5) * _SUBPIXEL).clip(-(2**28), 2**28)
+        fixed = np.round(fixed).reshape(*rims.shape[:2], -1, 2).astype(np.int32)
         for n in range(a.shape[0]):
             canvas = out[n, e]
-            for j in np.flatnonzero(front[n]):
+            for j in np.flatnonzero(drawn[n]):
                 cv2.fillConvexPoly(canvas, cv2.convexHull(fixed[n, j]), 1, cv2.LINE_8, _SHIFT)
     return out.astype(bool)
