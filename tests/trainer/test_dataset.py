@@ -205,19 +205,35 @@ def test_epochs_read_the_decode_cache_not_the_jpegs(
     assert load_cache(path, "ff" * 32, SMOKE.view_size) is None
 
 
-def test_aborted_episodes_are_left_out_and_a_changed_shard_is_refused(
+def test_aborted_episodes_are_left_out_and_a_changed_shard_is_refused_and_named(
     recorded_home: Path, tmp_path: Path
 ) -> None:
     home = copy_home(recorded_home, tmp_path / "home")
-    record = episodes_of(home)[0]
+    records = episodes_of(home)
+    record = records[0]
     with Catalog.open(home) as catalog:
         catalog.insert(dataclasses.replace(record, episode_uid="ab" * 16, status="aborted", streams={}))
     assert "ab" * 16 not in {r.episode_uid for r in build_mod.catalog_episodes(home)}
-    shard = home / record.path
-    data = bytearray(shard.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    shard.write_bytes(bytes(data))
-    with pytest.raises(DatasetError, match=r"sha256 \w+ is not the catalog.s"):
+
+    def damage(r) -> None:
+        shard = home / r.path
+        data = bytearray(shard.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        shard.write_bytes(bytes(data))
+
+    damage(record)
+    # one damaged shard is left out and named; the others still train (a retraining does not fail on it)
+    corpus = build_corpus(home, SMOKE, ("GraspBottle",), use_cache=False)
+    assert record.episode_uid not in corpus.episodes and len(corpus.episodes) == len(records) - 1
+    assert list(corpus.unreadable) == [record.episode_uid]
+    assert "is not the catalog's" in corpus.unreadable[record.episode_uid]
+    assert corpus.summary()["unreadable_episodes"] == 1
+    assert any(n.startswith(f"{record.episode_uid}: left out, unreadable: ") for n in corpus.notes)
+    for r in records[1:]:
+        damage(r)
+    with pytest.raises(
+        DatasetError, match=r"none of the \d+ committed episodes is readable.*sha256 \w+ is not"
+    ):
         build_corpus(home, SMOKE, ("GraspBottle",), use_cache=False)
 
 

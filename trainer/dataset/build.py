@@ -115,6 +115,7 @@ class Corpus:
     label_sources: dict[str, dict[str, str]] = field(default_factory=dict)  # subtask → uid → source
     notes: list[str] = field(default_factory=list)
     seed: int = 0  # the split's, also the state noise's (trainer.dataset.augment)
+    unreadable: dict[str, str] = field(default_factory=dict)  # committed episodes left out: uid → why
 
     @property
     def subtasks(self) -> list[str]:
@@ -166,20 +167,27 @@ class Corpus:
                 s: {"train": len(self.train[s]), "val": len(self.val[s]) if self.val[s] is not None else 0}
                 for s in self.train
             },
+            "unreadable_episodes": len(self.unreadable),
             "notes": list(self.notes),
         }
 
 
 def load_streams(
     home: Path, records: Sequence[EpisodeRecord], profile: Profile, *, use_cache: bool, progress: bool
-) -> dict[str, EpisodeStreams]:
-    out = {}
+) -> tuple[dict[str, EpisodeStreams], dict[str, str]]:
+    """The episodes that decode, and for each one that does not, why: one damaged shard is left out
+    (and named) instead of failing every training run that would include it."""
+    out, unreadable = {}, {}
     bar = tqdm(records, desc="episodes (decode/cache)", unit="ep", disable=not progress, leave=False)
     for record in bar:
-        out[record.episode_uid] = load_episode(
-            home, record, profile.view_size, profile.name, use_cache=use_cache
-        )
-    return out
+        try:
+            out[record.episode_uid] = load_episode(
+                home, record, profile.view_size, profile.name, use_cache=use_cache
+            )
+        except DatasetError as e:
+            log.warning("episode %s left out: %s", record.episode_uid, e)
+            unreadable[record.episode_uid] = str(e)
+    return out, unreadable
 
 
 def build_corpus(
@@ -208,10 +216,13 @@ def build_corpus(
     records = catalog_episodes(home, uids)
     if not records:
         raise DatasetError(f"no committed episodes in the catalog under {home}")
-    streams = load_streams(home, records, profile, use_cache=use_cache, progress=progress)
-    uid_list = [r.episode_uid for r in records]
+    streams, unreadable = load_streams(home, records, profile, use_cache=use_cache, progress=progress)
+    if not streams:
+        first = next(iter(unreadable.items()))
+        raise DatasetError(f"none of the {len(records)} committed episodes is readable (first: {first[1]})")
+    notes: list[str] = [f"{uid}: left out, unreadable: {why}" for uid, why in unreadable.items()]
+    uid_list = [r.episode_uid for r in records if r.episode_uid in streams]
     train_uids, val_uids = split_episodes(uid_list, profile.val_fraction, seed)
-    notes: list[str] = []
     per_split: dict[str, dict[str, list[StepTable]]] = {s: {"train": [], "val": []} for s in subtasks}
     phases: dict[str, dict[str, list[np.ndarray]]] = {s: {"train": [], "val": []} for s in subtasks}
     known_flags: dict[str, dict[str, list[np.ndarray]]] = {s: {"train": [], "val": []} for s in subtasks}
@@ -279,4 +290,5 @@ def build_corpus(
         label_sources=sources,
         notes=notes,
         seed=seed,
+        unreadable=unreadable,
     )
