@@ -7,8 +7,9 @@ capsules around each arm, from the base to the F/T sensor, covers the master's l
 the UR5's, and the masked pixels get one grey on both sides of the gap. What stays visible is what the
 two share: the gripper below the F/T sensor, the bottle, the cap, the table.
 
-    mask = ArmMask()                                       # the profile's (trainer.profiles)
-    frames = mask.apply(frames, q_rad)                     # (N, E, 3, S, S) uint8, (N, 2, 6) rad
+    mask = profile.arm_mask                                # trainer.profiles
+    if mask.applies_to(subtask):
+        frames = mask.apply(frames, q_rad, state7)         # (N, E, 3, S, S) uint8, (N, 2, 6), (N, 2, 7)
 
 The capsules are the UR5's link and housing sizes (services.sim.arm_mjcf.ROBOT_STYLE) and the hand's
 reach around the handle (services.sim.human_mjcf), each grown by `margin_m`: the master's encoders do not
@@ -31,17 +32,17 @@ from services.sim.arm_mjcf import ROBOT_STYLE, ROD_LENGTH_M
 from services.sim.camera import EYES, GLOBAL_VIEW_PX, StereoCamera
 from services.sim.layout import ARMS, Layout
 
+_CHUNK = 64  # frames whose capsules are projected at once
+_RIM = np.stack([np.cos(t := np.linspace(0.0, 2 * np.pi, 24, endpoint=False)), np.sin(t)], axis=-1)
+_SHIFT = 4  # OpenCV's fractional bits: 1/16 px
+_SUBPIXEL = 1 << _SHIFT
+_NEAR_M = 0.02  # the eyes' near plane
+
 # The operator's hand around the master's handle and the forearm behind it, in the flange frame
 # (z along the tool; services.sim.human_mjcf builds them): (from, to, radius), metres. The hand reaches
 # 4-6 cm from the handle's axis between 4 cm above the flange and the F/T sensor; the forearm runs
 # 27 cm back and up from the wrist. The thumb's tip reaches a little further (a sliver of it shows: 0.1 %
 # of the view, tests/sim/test_render_cli.py), which is left as the versions were trained.
-_CHUNK = 64  # frames rasterised at once
-_RIM = np.stack([np.cos(t := np.linspace(0.0, 2 * np.pi, 24, endpoint=False)), np.sin(t)], axis=-1)
-_SHIFT = 4  # OpenCV's fractional bits: 1/16 px
-_NEAR_M = 0.02  # the eyes' near plane
-_SUBPIXEL = 1 << _SHIFT
-
 HAND_CAPSULES_M = (
     ((-0.012, 0.0, -0.025), (-0.012, 0.0, ROD_LENGTH_M - 0.03), 0.055),
     ((-0.04, 0.0, -0.03), (-0.1615, 0.0, -0.2703), 0.035),
@@ -93,7 +94,7 @@ class ArmMask:
         cam = StereoCamera.from_layout(layout)
         q, s7 = np.asarray(q_rad, dtype=float), np.asarray(state7, dtype=float)
         out = np.zeros((len(q), len(EYES), size, size), dtype=bool)
-        for lo in range(0, len(q), _CHUNK):  # the rasteriser's temporaries grow with N · K · size²
+        for lo in range(0, len(q), _CHUNK):
             a, b, r = world_capsules(q[lo : lo + _CHUNK], s7[lo : lo + _CHUNK], self.margin_m, layout)
             out[lo : lo + _CHUNK] = rasterise(a, b, r, size, cam)
         return out
