@@ -67,7 +67,6 @@ class LoadedPolicy:
         """Build the networks of a loaded ModelVersion (ConfigError/RegistryError when it cannot run
         `subtasks`: a version trained with `m2r train --subtask GraspBottle` runs GraspBottle only)."""
         from services.common.errors import ConfigError
-        from trainer.dataset.arm_mask import ArmMask
         from trainer.policy import Policy
 
         policy = Policy(mv, device=device)
@@ -86,13 +85,24 @@ class LoadedPolicy:
             arms={s: spec.get("arm", ACTING_ARM[s]) for s, spec in policy.subtasks.items()},
             model_version=mv,
             wrench_history=int(config.get("wrench_history", 0)),
-            arm_mask=ArmMask.from_config(config.get("arm_mask")),
+            arm_mask=_arm_mask(mv, config),
         )
 
     def mask_for(self, subtask: str):
         """The arm mask the version's `subtask` views go through, None when they are not masked."""
         mask = self.arm_mask
         return mask if mask is not None and mask.applies_to(subtask) else None
+
+
+def _arm_mask(mv, config: dict):
+    """The version's arm mask (trainer.dataset.arm_mask), a ConfigError when its config holds a bad one."""
+    from services.common.errors import ConfigError
+    from trainer.dataset.arm_mask import ArmMask
+
+    try:
+        return ArmMask.from_config(config.get("arm_mask"))
+    except (ValueError, TypeError, AttributeError) as e:
+        raise ConfigError(f"{mv.path}: config.json has a bad arm_mask: {e}") from None
 
 
 @dataclass

@@ -260,3 +260,15 @@ def test_a_masked_version_sees_the_twin_with_its_arms_painted_out(home) -> None:
         painted = (views != plain).any(dim=1)  # (E, S, S)
         assert painted.any()  # the arms are in view at the start
         assert torch.allclose(views.permute(0, 2, 3, 1)[painted], torch.tensor(mask.grey / 255.0))
+
+
+@pytest.mark.parametrize("bad", [{"margin_m": -0.1}, {"grey": 300}, {"subtasks": 5}, "all"])
+def test_a_version_with_a_bad_arm_mask_is_refused_as_a_config_error(bad) -> None:
+    from types import SimpleNamespace
+
+    from services.common.errors import ConfigError
+    from services.robot.runtime import _arm_mask
+
+    with pytest.raises(ConfigError, match="bad arm_mask"):
+        _arm_mask(SimpleNamespace(path="v0009"), {"arm_mask": bad})
+    assert _arm_mask(SimpleNamespace(path="v0009"), {}).enabled is False  # versions before the mask
