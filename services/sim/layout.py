@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 ARMS = ("left", "right")
 
 
@@ -37,3 +39,11 @@ class Layout:
     head_target_xyz_m: tuple[float, float, float] = (0.47, -0.01, 0.87)
     stereo_baseline_m: float = 0.063  # ZED Mini
     bottle_region: BottleRegion = field(default_factory=BottleRegion)
+
+    def world_from_base(self, arm: str) -> np.ndarray:
+        """4x4 pose of the arm's base (DH frame 0) in the world: at base_xyz_m, yawed by base_yaw_rad."""
+        c, s = math.cos(self.base_yaw_rad), math.sin(self.base_yaw_rad)
+        out = np.eye(4)
+        out[:2, :2] = [[c, -s], [s, c]]
+        out[:3, 3] = self.base_xyz_m[arm]
+        return out

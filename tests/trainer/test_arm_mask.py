@@ -196,3 +196,13 @@ def test_a_capsule_reaching_behind_the_eyes_is_cut_at_the_near_plane(recwarn) ->
     assert masks[1].mean() > 0.3  # from the centre to behind the eye: it fills much of the view
     assert not masks[2].any()  # wholly behind: nothing
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_the_layouts_arm_bases_are_where_the_scene_puts_them() -> None:
+    from services.sim.layout import Layout
+    from services.sim.scene import SceneConfig
+    from services.sim.world import SimWorld
+
+    world = SimWorld(SceneConfig(variant="robot", bottle="A"))
+    for arm in ARMS:
+        assert np.allclose(Layout().world_from_base(arm), world.world_from_base(arm), atol=1e-9)

@@ -20,6 +20,7 @@ Ours, not the paper's (the paper relies on the gaze alone to suppress the gap).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -90,8 +91,9 @@ class ArmMask:
     ) -> np.ndarray:
         """(N, 2, 6) joint angles and (N, 2, 7) calibrated tip states of [left, right] → (N, E, size, size)
         bool: True where an arm is."""
-        layout = layout or Layout()
-        cam = StereoCamera.from_layout(layout)
+        layout, cam = (
+            (layout, StereoCamera.from_layout(layout)) if layout is not None else _default_geometry()
+        )
         q, s7 = np.asarray(q_rad, dtype=float), np.asarray(state7, dtype=float)
         out = np.zeros((len(q), len(EYES), size, size), dtype=bool)
         for lo in range(0, len(q), _CHUNK):
@@ -117,12 +119,11 @@ class ArmMask:
         return out
 
 
-def _world_from_base(layout: Layout, arm: str) -> np.ndarray:
-    c, s = np.cos(layout.base_yaw_rad), np.sin(layout.base_yaw_rad)
-    out = np.eye(4)
-    out[:2, :2] = [[c, -s], [s, c]]
-    out[:3, 3] = layout.base_xyz_m[arm]
-    return out
+@functools.cache
+def _default_geometry() -> tuple[Layout, StereoCamera]:
+    """The default layout and its camera, built once: the robot masks a view every control step."""
+    layout = Layout()
+    return layout, StereoCamera.from_layout(layout)
 
 
 def _points(frame: np.ndarray, local: np.ndarray) -> np.ndarray:
@@ -148,7 +149,7 @@ def world_capsules(q_rad: np.ndarray, state7: np.ndarray, margin_m: float, layou
     style = ROBOT_STYLE
     starts, ends, radii = [], [], []
     for k, arm in enumerate(ARMS):
-        world_from_base = _world_from_base(layout, arm)
+        world_from_base = layout.world_from_base(arm)
         fk = joint_frames(q_rad[:, k], UR5)  # 7 × (N, 4, 4), base frame
         base_from_tip, _ = tip_from_state7(state7[:, k])
         calibrated_flange = base_from_tip @ tip_from_flange()
