@@ -188,7 +188,7 @@ def metric_rows(metrics: dict[str, float]) -> list[dict]:
     for name, row in rows.items():
         split = "val" if "val_loss" in row else "train"
         entry = {"network": name, "split": split, "loss": row.get(f"{split}_loss")}
-        for metric in ("zero_motion_loss", "mean_action_loss", "nll", "err_px", "accuracy", "bce"):
+        for metric in ("zero_motion_loss", "mean_action_loss", "nll", "mse", "err_px", "accuracy", "bce"):
             if f"{split}_{metric}" in row:
                 entry[metric] = row[f"{split}_{metric}"]
         if "best_epoch" in row:

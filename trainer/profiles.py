@@ -18,7 +18,9 @@ Every profile leaves the demonstrator's waits out, trains the nets that read the
 with corrective targets, and trains the gaze MDN on views with random rectangles painted over them, so that
 it finds the target and not the (human) hands (trainer.dataset.augment; ours, not the paper's). The cpu
 profile paints both arms out of GraspCap's and Rotate's views by their kinematics, in training and on the
-robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there. The cpu and smoke
+robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there, and its force net
+predicts a mixture over the action instead of one action (ForceNetConfig.action_components; ours): a
+regression averaged "turn on" and "let go" into a slip. The cpu and smoke
 profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 `network_config(kind)` turns a profile into a network's config dataclass.
@@ -72,6 +74,7 @@ class Profile:
     # so the force net can tell a stroke's start from its end and a regrasp from a stroke
     wrench_history: int = 0
     force_gripper: bool = False  # ours: the force net also reads the gripper command (ForceNetConfig)
+    force_components: int = 0  # ours: > 0 → the force net's action is a mixture (ForceNetConfig)
     # ours: the subtasks whose views have both arms painted out by their kinematics, in training and on the
     # robot alike (trainer.dataset.arm_mask); none by default
     arm_mask: ArmMask = field(default_factory=ArmMask)
@@ -113,6 +116,7 @@ class Profile:
                 transformer=self.transformer_config(),
                 mlp_hidden=self.mlp_hidden,
                 gripper_input=self.force_gripper,
+                action_components=self.force_components,
             )
         if kind == "no_gaze":
             return NoGazeConfig(
@@ -186,6 +190,9 @@ PROFILES: dict[str, Profile] = {
         # window alone, 9/18 with a 1.6 s history, 14/18 with the history and the gripper command
         wrench_history=16,
         force_gripper=True,
+        # 50 trials from the hand-over, 120 demonstrations: 18/50 with the regression, 40/50 with a
+        # 5-component mixture over the action (ForceNetConfig.action_components)
+        force_components=5,
         # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:
         # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask). GraspBottle
         # (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked (the right gripper's top is
@@ -215,6 +222,7 @@ PROFILES: dict[str, Profile] = {
         wrench_window=8,
         wrench_history=2,
         force_gripper=True,
+        force_components=2,
         transformer_d_model=16,
         transformer_heads=2,
         transformer_layers=1,

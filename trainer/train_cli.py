@@ -140,7 +140,9 @@ def _report(outcome, path: Path, world_size: int, as_json: bool, metric_rows) ->
         print(f"    {s:<12} {n['train']:>6} train steps {n['val']:>6} val steps")
     print(f"  {'network':<22} {'split':<5} {'loss':>10} {'zero-motion':>12} {'mean-action':>12}  other")
     for r in rows:
-        other = "  ".join(f"{k}={r[k]:.4g}" for k in ("accuracy", "nll", "err_px") if k in r)
+        # a mixture's loss is its NLL: its mse is what compares with the zero-motion and mean-action columns
+        keys = ("accuracy", "nll", "mse", "err_px") if "nll" in r else ("accuracy", "err_px")
+        other = "  ".join(f"{k}={r[k]:.4g}" for k in keys if k in r)
         zero = f"{r['zero_motion_loss']:.4g}" if "zero_motion_loss" in r else "-"
         mean = f"{r['mean_action_loss']:.4g}" if "mean_action_loss" in r else "-"
         loss = f"{r['loss']:.4g}" if r.get("loss") is not None else "-"

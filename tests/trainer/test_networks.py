@@ -366,6 +366,54 @@ def test_a_force_net_with_gripper_input_reads_the_state_s_gripper_only() -> None
     assert torch.isfinite(net.loss(b)[0])
 
 
+def _tiny_force_net(components: int) -> ForceNet:
+    tcfg = WrenchTransformerConfig(window=4, d_model=8, heads=2, layers=1, ff_dim=16)
+    return ForceNet(
+        ForceNetConfig(
+            fovea_size=8, conv_channels=(4,), transformer=tcfg, mlp_hidden=32, action_components=components
+        )
+    )
+
+
+def test_a_mixture_force_net_acts_on_its_most_weighted_component() -> None:
+    torch.manual_seed(0)
+    net = _tiny_force_net(4).eval()
+    b = fake_batch(16, 8, 4)
+    mixture = net.mixture(net._features(b[K.FOVEA], b[K.WRENCH], None))
+    assert mixture.batch_shape == (B,) and mixture.event_shape == (7,)
+    best = mixture.mixture_distribution.logits.argmax(-1)
+    expected = mixture.component_distribution.mean[torch.arange(B), best]
+    assert torch.equal(net(b[K.FOVEA], b[K.WRENCH]), expected)
+    loss, parts = net.loss(b)
+    assert torch.allclose(loss, -mixture.log_prob(b[K.ACTION]).mean()) and set(parts) == {"nll", "mse"}
+    assert build_network("force_net", network_record(net)["config"]).config.action_components == 4
+    with pytest.raises(ConfigError, match="action_components"):
+        ForceNetConfig(action_components=-1)
+
+
+def test_a_mixture_keeps_two_demonstrated_choices_apart_where_a_regression_averages_them() -> None:
+    """The same observation, two demonstrated actions (turn on squeezing, or open without turning): the
+    regression learns their average (turn while opening), the mixture one of the two."""
+    b = fake_batch(16, 8, 4, b=64)
+    for key in (K.FOVEA, K.WRENCH):
+        b[key] = b[key][:1].expand_as(b[key]).contiguous()
+    turn, release = torch.zeros(7), torch.zeros(7)
+    turn[5], turn[6], release[6] = 1.0, -1.0, 1.0  # yaw, gripper
+    b[K.ACTION] = torch.stack([turn if i % 2 else release for i in range(64)])
+    out = {}
+    for components in (0, 2):
+        torch.manual_seed(0)  # a mixture can also settle in one broad component: a fixed start
+        net = _tiny_force_net(components)
+        opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+        for _ in range(300):
+            opt.zero_grad()
+            net.loss(b)[0].backward()
+            opt.step()
+        out[components] = net.eval()(b[K.FOVEA][:1], b[K.WRENCH][:1])[0].detach()
+    assert torch.allclose(out[0], (turn + release) / 2, atol=0.1)
+    assert min((out[2] - turn).abs().max(), (out[2] - release).abs().max()) < 0.1
+
+
 def test_no_gaze_with_force_needs_the_wrench() -> None:
     p = get_profile("smoke")
     net = NoGaze(p.network_config("no_gaze", with_wrench=True))
