@@ -68,7 +68,11 @@ class SubtaskSpec:
         return {
             role: build_network(
                 self.kind(role),
-                profile.network_config(self.kind(role), with_wrench=self.uses_wrench and role == "no_gaze"),
+                profile.network_config(
+                    self.kind(role),
+                    with_wrench=self.uses_wrench and role == "no_gaze",
+                    subtask=self.subtask,
+                ),
             )
             for role in self.roles
         }

@@ -18,9 +18,10 @@ Every profile leaves the demonstrator's waits out, trains the nets that read the
 with corrective targets, and trains the gaze MDN on views with random rectangles painted over them, so that
 it finds the target and not the (human) hands (trainer.dataset.augment; ours, not the paper's). The cpu
 profile paints both arms out of GraspCap's and Rotate's views by their kinematics, in training and on the
-robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there, and its force net
-predicts a mixture over the action instead of one action (ForceNetConfig.action_components; ours): a
-regression averaged "turn on" and "let go" into a slip. The cpu and smoke
+robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there, and its Rotate net
+predicts a mixture over the action instead of one action (`action_components`,
+trainer.networks.action_mixture; ours): a regression averaged "turn on" and "let go" into a slip. The
+cpu and smoke
 profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 `network_config(kind)` turns a profile into a network's config dataclass.
@@ -74,7 +75,9 @@ class Profile:
     # so the force net can tell a stroke's start from its end and a regrasp from a stroke
     wrench_history: int = 0
     force_gripper: bool = False  # ours: the force net also reads the gripper command (ForceNetConfig)
-    force_components: int = 0  # ours: > 0 → the force net's action is a mixture (ForceNetConfig)
+    # ours: (subtask, K) pairs: that subtask's action nets predict a K-component mixture over the action
+    # (trainer.networks.action_mixture); the others, and every subtask by default, the paper's one action
+    action_components: tuple[tuple[str, int], ...] = ()
     # ours: the subtasks whose views have both arms painted out by their kinematics, in training and on the
     # robot alike (trainer.dataset.arm_mask); none by default
     arm_mask: ArmMask = field(default_factory=ArmMask)
@@ -86,8 +89,12 @@ class Profile:
                 f"{self.global_size} px and hold the {self.fovea_size} px fovea"
             )
 
-    def network_config(self, kind: str, *, with_wrench: bool = False):
-        """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate)."""
+    def components(self, subtask: str | None) -> int:
+        return dict(self.action_components).get(subtask, 0) if subtask else 0
+
+    def network_config(self, kind: str, *, with_wrench: bool = False, subtask: str | None = None):
+        """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate), for
+        `subtask`'s nets where the profile treats subtasks differently (action_components)."""
         if kind == "gaze_mdn":
             return GazeMDNConfig(
                 image_size=self.global_size,
@@ -99,11 +106,17 @@ class Profile:
             )
         if kind == "global_action":
             return GlobalActionConfig(
-                fovea_size=self.fovea_size, conv_channels=self.action_channels, mlp_hidden=self.mlp_hidden
+                fovea_size=self.fovea_size,
+                conv_channels=self.action_channels,
+                mlp_hidden=self.mlp_hidden,
+                action_components=self.components(subtask),
             )
         if kind == "local_action":
             return LocalActionConfig(
-                fovea_size=self.fovea_size, channels=self.local_channels, mlp_hidden=self.mlp_hidden
+                fovea_size=self.fovea_size,
+                channels=self.local_channels,
+                mlp_hidden=self.mlp_hidden,
+                action_components=self.components(subtask),
             )
         if kind == "classifier":
             return ClassifierConfig(
@@ -116,7 +129,7 @@ class Profile:
                 transformer=self.transformer_config(),
                 mlp_hidden=self.mlp_hidden,
                 gripper_input=self.force_gripper,
-                action_components=self.force_components,
+                action_components=self.components(subtask),
             )
         if kind == "no_gaze":
             return NoGazeConfig(
@@ -125,6 +138,7 @@ class Profile:
                 conv_strides=self.gaze_strides,
                 force=self.transformer_config() if with_wrench else None,
                 mlp_hidden=self.mlp_hidden,
+                action_components=self.components(subtask),
             )
         raise ConfigError(f"unknown network kind {kind!r}")
 
@@ -190,9 +204,9 @@ PROFILES: dict[str, Profile] = {
         # window alone, 9/18 with a 1.6 s history, 14/18 with the history and the gripper command
         wrench_history=16,
         force_gripper=True,
-        # 50 trials from the hand-over, 120 demonstrations: 18/50 with the regression, 40/50 with a
-        # 5-component mixture over the action (ForceNetConfig.action_components)
-        force_components=5,
+        # Rotate, 50 trials from the hand-over, 120 demonstrations: 18/50 with the regression, 40/50 with
+        # a 5-component mixture over the action
+        action_components=(("Rotate", 5),),
         # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:
         # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask). GraspBottle
         # (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked (the right gripper's top is
@@ -222,7 +236,7 @@ PROFILES: dict[str, Profile] = {
         wrench_window=8,
         wrench_history=2,
         force_gripper=True,
-        force_components=2,
+        action_components=(("Rotate", 2),),
         transformer_d_model=16,
         transformer_heads=2,
         transformer_layers=1,

@@ -7,11 +7,13 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from services.common.errors import ConfigError
 from trainer import batch as K
-from trainer.networks import NETWORKS, build_network, network_record
+from trainer.evaluate import predict_action
+from trainer.networks import NETWORKS, action_mixture, build_network, network_record
 from trainer.networks.classifier import Classifier, ClassifierConfig
 from trainer.networks.force_net import ForceNet, ForceNetConfig, WrenchTransformerConfig, attention_rollout
 from trainer.networks.foveation import crop_origin_px, foveate, global_from_view, normalised_from_px
@@ -375,20 +377,39 @@ def _tiny_force_net(components: int) -> ForceNet:
     )
 
 
-def test_a_mixture_force_net_acts_on_its_most_weighted_component() -> None:
+@pytest.mark.parametrize("kind", ["global_action", "local_action", "force_net", "no_gaze"])
+def test_a_mixture_action_net_acts_on_its_most_weighted_component(kind: str) -> None:
     torch.manual_seed(0)
-    net = _tiny_force_net(4).eval()
-    b = fake_batch(16, 8, 4)
-    mixture = net.mixture(net._features(b[K.FOVEA], b[K.WRENCH], None))
+    p = dataclasses.replace(get_profile("smoke"), action_components=(("GraspCap", 3),))
+    assert p.network_config(kind, subtask="GraspBottle").action_components == 0  # the paper's elsewhere
+    cfg = p.network_config(kind, with_wrench=True, subtask="GraspCap")
+    net = build_network(kind, network_record(build_network(kind, cfg))["config"]).eval()
+    assert net.config.action_components == 3
+    b = fake_batch(p.global_size, p.fovea_size, p.wrench_rows)
+    action = predict_action(net, b)
+    loss, parts = net.loss(b)
+    assert action.shape == (B, 7) and set(parts) == {"nll", "mse"} and torch.isfinite(loss)
+    assert torch.allclose(parts["mse"], F.mse_loss(action, b[K.ACTION]))
+    with pytest.raises(ConfigError, match="action_components"):
+        type(cfg)(action_components=-1)
+
+
+def test_the_mixture_acts_on_the_mean_of_its_most_weighted_component_and_is_fitted_by_its_nll() -> None:
+    torch.manual_seed(0)
+    cfg = ForceNetConfig(action_components=4)
+    raw = torch.randn(B, action_mixture.output_dim(cfg))
+    assert raw.shape[1] == 4 * (1 + 2 * 7)
+    mixture = action_mixture.mixture(raw, cfg)
     assert mixture.batch_shape == (B,) and mixture.event_shape == (7,)
     best = mixture.mixture_distribution.logits.argmax(-1)
-    expected = mixture.component_distribution.mean[torch.arange(B), best]
-    assert torch.equal(net(b[K.FOVEA], b[K.WRENCH]), expected)
-    loss, parts = net.loss(b)
-    assert torch.allclose(loss, -mixture.log_prob(b[K.ACTION]).mean()) and set(parts) == {"nll", "mse"}
-    assert build_network("force_net", network_record(net)["config"]).config.action_components == 4
-    with pytest.raises(ConfigError, match="action_components"):
-        ForceNetConfig(action_components=-1)
+    means = mixture.component_distribution.mean  # (B, K, 7)
+    assert torch.equal(action_mixture.act(raw, cfg), means[torch.arange(B), best])
+    target = torch.randn(B, 7)
+    loss, parts = action_mixture.loss(raw, target, cfg)
+    assert torch.allclose(loss, -mixture.log_prob(target).mean()) and set(parts) == {"nll", "mse"}
+    plain, one = ForceNetConfig(), raw[:, :7]  # the paper's: the head's output is the action
+    assert action_mixture.output_dim(plain) == 7 and torch.equal(action_mixture.act(one, plain), one)
+    assert torch.allclose(action_mixture.loss(one, target, plain)[0], F.mse_loss(one, target))
 
 
 def test_a_mixture_keeps_two_demonstrated_choices_apart_where_a_regression_averages_them() -> None:

@@ -15,10 +15,9 @@ joins the features before the MLP: whether the fingers are open or squeezing the
 leaves ambiguous. Without it the state is not read.
 
 With `action_components` > 0 (ours; 0 is the paper's regression) the MLP's output is a Gaussian mixture
-over the action (diagonal components; Bishop 1994, as the gaze MDN), fitted by its negative log-likelihood,
-and the net acts on the most-weighted component's mean. Why: at the end of a stroke the demonstrator
-either turns on or lets go to regrasp; a squared-error fit averages the two into "turn while opening",
-which slides the fingers over the cap. A mixture keeps them apart and picks one.
+over the action (trainer.networks.action_mixture). At a stroke's end the demonstrator either turns on or
+lets go to regrasp; a squared-error fit averages the two into "turn while opening", which slides the
+fingers over the cap.
 """
 
 from __future__ import annotations
@@ -26,12 +25,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
-import torch.nn.functional as F
-from torch import distributions as D
 from torch import nn
 
 from services.common.errors import ConfigError
 from trainer import batch as K
+from trainer.networks import action_mixture
 from trainer.networks.layers import ConvPoolEncoder, mlp, stack_eyes
 
 
@@ -65,14 +63,10 @@ class ForceNetConfig:
     mlp_layers: int = 3
     action_dim: int = K.ACTION_DIM
     gripper_input: bool = False
-    action_components: int = 0  # ours: > 0 → a mixture over the action (see the module's doc)
-    min_std: float = 0.02  # each mixture component's per-axis scale floor, normalised action units
+    action_components: int = 0  # ours: > 0 → a mixture over the action (trainer.networks.action_mixture)
 
     def __post_init__(self) -> None:
-        if self.action_components < 0 or self.min_std <= 0:
-            raise ConfigError(
-                f"bad force net config: action_components {self.action_components}, min_std {self.min_std}"
-            )
+        action_mixture.check(self.action_components, "force net")
 
 
 GRIPPER_FEATURE = slice(9, 10)  # the gripper in services.kinematics.state.encode10's layout
@@ -165,13 +159,12 @@ class ForceNet(nn.Module):
         )
         self.transformer = WrenchTransformer(config.transformer)
         in_dim = self.cnn.out_dim + config.transformer.out_dim + int(config.gripper_input)
-        k, d = config.action_components, config.action_dim
-        out_dim = k * (1 + 2 * d) if k else d  # mixture: logits, means, scales per component
+        out_dim = action_mixture.output_dim(config)
         self.head = mlp(in_dim, config.mlp_hidden, config.mlp_layers, out_dim)
         if config.gripper_input:
             self.reads = (*ForceNet.reads, K.STATE)
 
-    def _features(
+    def _head_output(
         self, fovea: torch.Tensor, wrench: torch.Tensor, state: torch.Tensor | None
     ) -> torch.Tensor:
         parts = [self.cnn(stack_eyes(fovea)), self.transformer(wrench)]
@@ -181,38 +174,16 @@ class ForceNet(nn.Module):
             parts.append(state[:, GRIPPER_FEATURE])
         return self.head(torch.cat(parts, dim=-1))
 
-    def mixture(self, raw: torch.Tensor) -> D.MixtureSameFamily:
-        """The head's output (B, K·(1 + 2D)) as the mixture Σ_i softmax(logits)_i · N(means_i, scales_i²)."""
-        b, k, d = raw.shape[0], self.config.action_components, self.config.action_dim
-        logits, means, scales = raw.split([k, k * d, k * d], dim=-1)
-        scales = F.softplus(scales.reshape(b, k, d)) + self.config.min_std
-        components = D.Independent(D.Normal(means.reshape(b, k, d), scales), 1)
-        return D.MixtureSameFamily(D.Categorical(logits=logits), components)
-
-    @staticmethod
-    def most_weighted(mixture: D.MixtureSameFamily) -> torch.Tensor:
-        """(B, D): each sample's most-weighted component's mean (a fast stand-in for the mode)."""
-        means = mixture.component_distribution.mean  # (B, K, D)
-        best = mixture.mixture_distribution.logits.argmax(-1)
-        return means[torch.arange(means.shape[0], device=means.device), best]
-
     def forward(
         self, fovea: torch.Tensor, wrench: torch.Tensor, state: torch.Tensor | None = None
     ) -> torch.Tensor:
         """`state`: the normalised 10-D state (B, 10), read only with gripper_input. → the action (B, 7)."""
-        raw = self._features(fovea, wrench, state)
-        return self.most_weighted(self.mixture(raw)) if self.config.action_components else raw
+        raw = self._head_output(fovea, wrench, state)
+        return action_mixture.act(raw, self.config)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        raw = self._features(batch[K.FOVEA], batch[K.WRENCH], batch.get(K.STATE))
-        target = batch[K.ACTION]
-        if not self.config.action_components:
-            mse = F.mse_loss(raw, target)
-            return mse, {"mse": mse.detach()}
-        mixture = self.mixture(raw)
-        nll = -mixture.log_prob(target).mean()
-        mse = F.mse_loss(self.most_weighted(mixture), target).detach()  # comparable with the regression's
-        return nll, {"nll": nll.detach(), "mse": mse}
+        raw = self._head_output(batch[K.FOVEA], batch[K.WRENCH], batch.get(K.STATE))
+        return action_mixture.loss(raw, batch[K.ACTION], self.config)
 
     @torch.no_grad()
     def attention_maps(self, wrench: torch.Tensor) -> list[torch.Tensor]:

@@ -1,7 +1,8 @@
 """The local-action network (paper, Sec. "Dual-action"; Fig. 5b): the slow, precise action once the hand is
 inside the fovea. Fovea only, no robot state, so the master's kinematic gap cannot reach it.
 One conv (3×3, 32 ch) + ReLU → 9 residual blocks (He et al. 2016) with a max-pool (stride 2) after every
-second block → flatten → MLP of 200-node FCs → Δ of the 7-D state. ℓ2 loss.
+second block → flatten → MLP of 200-node FCs → Δ of the 7-D state. ℓ2 loss (with `action_components` > 0,
+ours: a mixture over the action, trainer.networks.action_mixture).
 
     local_action(fovea (B, E, 3, F, F)) → action (B, 7);  body = [R R P R R P R R P R R P R]
 """
@@ -16,6 +17,7 @@ from torch import nn
 
 from services.common.errors import ConfigError
 from trainer import batch as K
+from trainer.networks import action_mixture
 from trainer.networks.layers import mlp, stack_eyes
 
 
@@ -30,6 +32,7 @@ class LocalActionConfig:
     mlp_hidden: int = 200
     mlp_layers: int = 2  # hidden FC layers
     action_dim: int = K.ACTION_DIM
+    action_components: int = 0  # ours: > 0 → a mixture over the action
 
     @property
     def pools(self) -> int:
@@ -40,6 +43,7 @@ class LocalActionConfig:
             raise ConfigError(f"bad local-action config: {self}")
         if self.fovea_size % (2**self.pools):
             raise ConfigError(f"fovea size {self.fovea_size} is not divisible by 2^{self.pools} (the pools)")
+        action_mixture.check(self.action_components, "local-action net")
 
 
 class ResidualBlock(nn.Module):
@@ -71,12 +75,17 @@ class LocalAction(nn.Module):
                 body.append(nn.MaxPool2d(2, 2))
         self.body = nn.Sequential(*body)
         side = config.fovea_size // 2**config.pools
-        self.head = mlp(c * side * side, config.mlp_hidden, config.mlp_layers, config.action_dim)
+        out_dim = action_mixture.output_dim(config)
+        self.head = mlp(c * side * side, config.mlp_hidden, config.mlp_layers, out_dim)
+
+    def _head_output(self, fovea: torch.Tensor) -> torch.Tensor:
+        x = self.body(self.stem(stack_eyes(fovea)))  # (B, C, F/2^pools, F/2^pools)
+        return self.head(x.flatten(1))
 
     def forward(self, fovea: torch.Tensor) -> torch.Tensor:
-        x = self.body(self.stem(stack_eyes(fovea)))  # (B, C, F/2^pools, F/2^pools)
-        return self.head(x.flatten(1))  # (B, action_dim)
+        raw = self._head_output(fovea)
+        return action_mixture.act(raw, self.config)  # (B, 7)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        mse = F.mse_loss(self(batch[K.FOVEA]), batch[K.ACTION])
-        return mse, {"mse": mse.detach()}
+        raw = self._head_output(batch[K.FOVEA])
+        return action_mixture.loss(raw, batch[K.ACTION], self.config)

@@ -1,6 +1,7 @@
 """The no-gaze baseline (paper, Sec. "Test setup", after Zhang et al. 2018): the whole stereo global view
 through 5 × (conv + ReLU) → SpatialSoftmax keypoints, with the 10-D state (and, for Rotate, the F/T
-Transformer) → MLP of 200-node FCs → Δ of the 7-D state. No gaze, no fovea. ℓ2 loss.
+Transformer) → MLP of 200-node FCs → Δ of the 7-D state. No gaze, no fovea. ℓ2 loss, or a mixture over the
+action where the profile gives the subtask one (trainer.networks.action_mixture), as the full model.
 
     no_gaze(global_view (B, E, 3, S, S), state (B, 10), wrench (B, T, 12) | None) → action (B, 7)
 """
@@ -10,10 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from trainer import batch as K
+from trainer.networks import action_mixture
 from trainer.networks.force_net import WrenchTransformer, WrenchTransformerConfig
 from trainer.networks.layers import mlp, stack_eyes
 from trainer.networks.spatial_softmax import KeypointEncoder, KeypointEncoderConfig
@@ -31,6 +32,10 @@ class NoGazeConfig:
     mlp_hidden: int = 200
     mlp_layers: int = 3
     action_dim: int = K.ACTION_DIM
+    action_components: int = 0  # ours: > 0 → a mixture over the action (trainer.networks.action_mixture)
+
+    def __post_init__(self) -> None:
+        action_mixture.check(self.action_components, "no-gaze net")
 
 
 class NoGaze(nn.Module):
@@ -51,10 +56,15 @@ class NoGaze(nn.Module):
         )
         self.transformer = WrenchTransformer(config.force) if config.force is not None else None
         in_dim = self.encoder.out_dim + config.state_dim + (config.force.out_dim if config.force else 0)
-        self.head = mlp(in_dim, config.mlp_hidden, config.mlp_layers, config.action_dim)
+        self.head = mlp(in_dim, config.mlp_hidden, config.mlp_layers, action_mixture.output_dim(config))
 
     def forward(
         self, global_view: torch.Tensor, state: torch.Tensor, wrench: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return action_mixture.act(self._head_output(global_view, state, wrench), self.config)
+
+    def _head_output(
+        self, global_view: torch.Tensor, state: torch.Tensor, wrench: torch.Tensor | None
     ) -> torch.Tensor:
         parts = [self.encoder(stack_eyes(global_view)), state]  # (B, 2C) keypoints, (B, 10)
         if self.transformer is not None:
@@ -67,5 +77,5 @@ class NoGaze(nn.Module):
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         wrench = batch[K.WRENCH] if self.transformer is not None else None
-        mse = F.mse_loss(self(batch[K.GLOBAL_VIEW], batch[K.STATE], wrench), batch[K.ACTION])
-        return mse, {"mse": mse.detach()}
+        raw = self._head_output(batch[K.GLOBAL_VIEW], batch[K.STATE], wrench)
+        return action_mixture.loss(raw, batch[K.ACTION], self.config)
