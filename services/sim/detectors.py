@@ -1,7 +1,9 @@
 """Success detectors per subtask, as in the paper's test, and the cumulative success it reports.
 
 GraspBottle: both right finger pads touch the bottle and its axis is tilted less than the tilt limit.
-GraspCap: both left pads touch the cap, which lies between them (the tip within a cap radius of its axis).
+GraspCap: both left pads touch the cap, which lies between them (the tip within a cap radius of its axis)
+and along them (the tip within `grasp_height_m` of the cap's mid-height: a grasp on the cap's rim touches
+it with both pads but cannot turn it; the demonstrator grasps within 2 mm).
 Rotate: the cap turned ≥ 90°, the fingers did not slide on the cap by more than the slip limit while
 gripping it, the bottle never tilted past the limit and the right hand still holds it.
 Each subtask is judged at its end (the demonstrator's or the replayed foot-pedal "end" press, or the end
@@ -25,6 +27,9 @@ class DetectorLimits:
     opened_rad: float = math.radians(90.0)
     slip_limit_rad: float = math.radians(10.0)
     min_grip_force_n: float = 2.0
+    # the 22 mm pads then cover at least half of bottle A's 20 mm cap; policies that missed it grasped
+    # 10-23 mm above the middle and then failed to turn the cap
+    grasp_height_m: float = 0.01
 
 
 @dataclass
@@ -95,6 +100,10 @@ class TaskMonitor:
         cap_in_bottle = np.linalg.inv(w.world_from_bottle()) @ np.append(w.world_cap_centre_m(), 1.0)
         if math.hypot(*(tip_in_bottle[:2] - cap_in_bottle[:2])) > w.spec.cap_radius_m:
             return False, "cap not between the fingers"
+        height_m = tip_in_bottle[2] - cap_in_bottle[2]
+        if abs(height_m) > self.limits.grasp_height_m:
+            where = "above" if height_m > 0 else "below"
+            return False, f"fingers {1000 * abs(height_m):.0f} mm {where} the cap's middle (on its rim)"
         return True, "ok"
 
     def end(self, subtask: str) -> bool:

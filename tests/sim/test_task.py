@@ -72,6 +72,31 @@ def test_detectors_refuse_an_empty_grasp() -> None:
         monitor.end("Dance")
 
 
+def test_a_grasp_on_the_cap_s_rim_is_not_a_graspcap() -> None:
+    """Both pads squeeze the cap at every height here; only the grasps along the cap's middle count."""
+    from services.sim.demonstrator import home_tip_poses
+    from services.sim.motion import frame
+    from services.sim.rig import home_joint_angles
+
+    world = SimWorld(SceneConfig())
+    setup = EpisodeSetup((0.47, 0.0), 0.0, 0.2)
+    world.reset(setup, home_joint_angles(world, home_tip_poses()), 0.085)
+    cap, axis = world.world_cap_centre_m(), world.world_from_bottle()[:3, 2]
+    verdicts = {}
+    for height_mm in (1, 8, 14, 18):
+        tips = {**home_tip_poses(), "left": frame(cap + height_mm / 1000 * axis, (1.0, 0.0, 0.0), -axis)}
+        world.reset(setup, home_joint_angles(world, tips), 0.045)
+        world.set_gripper("left", 2 * world.spec.cap_radius_m - 0.008)
+        for _ in range(500):  # 1 s: the fingers close on the cap
+            world.step()
+        assert all(world.pad_contacts("left", frozenset({world.cap_geom}))) and world.grip_force_n("left") > 2
+        monitor = TaskMonitor(world)
+        verdicts[height_mm] = (monitor.end("GraspCap"), monitor.outcome.reason["GraspCap"])
+    assert verdicts[1] == (True, "ok") and verdicts[8] == (True, "ok")
+    for height_mm in (14, 18):
+        assert verdicts[height_mm][0] is False and "above the cap's middle" in verdicts[height_mm][1]
+
+
 def test_the_calibrated_replay_succeeds_and_corrects_the_sag(
     master_episode: list, calibration_session
 ) -> None:
