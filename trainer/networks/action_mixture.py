@@ -1,11 +1,13 @@
 """An action net's output as one action (the paper's ℓ2 regression) or as a Gaussian mixture over it (ours).
 
-With `components` = 0 the head's output is the action and the loss is its squared error. With K > 0 the
+With `action_components` = 0 the head's output is the action and the loss its squared error. With K > 0 the
 head's output (B, K·(1 + 2D)) holds each component's logit, mean and scale: p(a) = Σ_i softmax(logit)_i ·
 N(a; mean_i, diag(scale_i²)) (Bishop 1994, as the gaze MDN), fitted by its negative log-likelihood, and the
 net acts on the most-weighted component's mean. Why: where demonstrations make two different moves from
 the same observation (at a stroke's end, turn on or let go to regrasp) a squared-error fit learns their
-average, which is neither; a mixture keeps them apart and the robot takes one.
+average, which is neither; a mixture keeps them apart and the robot takes one. Where most steps hold
+still and the move that matters is rare (GraspCap's descent), the most-weighted component is "hold" and
+the robot stalls (README, Training): which subtasks use it is the profile's choice.
 
     output_dim(cfg) → the head's width;  act(raw, cfg) → (B, D);  loss(raw, target, cfg) → (loss, parts)
 
