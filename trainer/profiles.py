@@ -21,8 +21,7 @@ profile paints both arms out of GraspCap's and Rotate's views by their kinematic
 robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there, and its Rotate net
 predicts a mixture over the action instead of one action (`action_components`,
 trainer.networks.action_mixture; ours): a regression averaged "turn on" and "let go" into a slip. The
-cpu and smoke
-profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
+cpu and smoke profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 `network_config(kind)` turns a profile into a network's config dataclass.
 """
@@ -90,6 +89,7 @@ class Profile:
             )
 
     def components(self, subtask: str | None) -> int:
+        """How many mixture components `subtask`'s action nets predict (0: one action)."""
         return dict(self.action_components).get(subtask, 0) if subtask else 0
 
     def network_config(self, kind: str, *, with_wrench: bool = False, subtask: str | None = None):

@@ -96,8 +96,9 @@ class TaskMonitor:
         w = self.world
         if not all(w.pad_contacts("left", frozenset({w.cap_geom}))):
             return False, "left pads not both on the cap"
-        tip_in_bottle = np.linalg.inv(w.world_from_bottle()) @ np.append(w.world_from_tip("left")[:3, 3], 1.0)
-        cap_in_bottle = np.linalg.inv(w.world_from_bottle()) @ np.append(w.world_cap_centre_m(), 1.0)
+        bottle_from_world = np.linalg.inv(w.world_from_bottle())
+        tip_in_bottle = bottle_from_world @ np.append(w.world_from_tip("left")[:3, 3], 1.0)
+        cap_in_bottle = bottle_from_world @ np.append(w.world_cap_centre_m(), 1.0)
         if math.hypot(*(tip_in_bottle[:2] - cap_in_bottle[:2])) > w.spec.cap_radius_m:
             return False, "cap not between the fingers"
         height_m = tip_in_bottle[2] - cap_in_bottle[2]

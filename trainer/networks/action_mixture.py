@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import distributions as D
 
 from services.common.errors import ConfigError
+from trainer.networks.layers import most_weighted_mean
 
 MIN_STD = 0.02  # each component's per-axis scale floor, normalised action units
 
@@ -53,9 +54,7 @@ def mixture(raw: torch.Tensor, cfg: HeadConfig) -> D.MixtureSameFamily:
 
 def most_weighted(p: D.MixtureSameFamily) -> torch.Tensor:
     """(B, D): each sample's most-weighted component's mean (a fast stand-in for the mode)."""
-    means = p.component_distribution.mean  # (B, K, D)
-    best = p.mixture_distribution.logits.argmax(-1)
-    return means[torch.arange(means.shape[0], device=means.device), best]
+    return most_weighted_mean(p.mixture_distribution.logits, p.component_distribution.mean)
 
 
 def act(raw: torch.Tensor, cfg: HeadConfig) -> torch.Tensor:

@@ -25,7 +25,7 @@ from torch import nn
 
 from services.common.errors import ConfigError
 from trainer import batch as K
-from trainer.networks.layers import mlp, stack_eyes
+from trainer.networks.layers import mlp, most_weighted_mean, stack_eyes
 from trainer.networks.spatial_softmax import KeypointEncoder, KeypointEncoderConfig
 
 
@@ -134,7 +134,7 @@ class GazeMDN(nn.Module):
     @staticmethod
     def _most_weighted(logits: torch.Tensor, means: torch.Tensor) -> torch.Tensor:
         """(B, D): each sample's most-weighted component mean, clamped to the image."""
-        return means[torch.arange(means.shape[0], device=means.device), logits.argmax(-1)].clamp(-1.0, 1.0)
+        return most_weighted_mean(logits, means).clamp(-1.0, 1.0)
 
     @torch.no_grad()
     def predict(self, global_view: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,5 @@
-"""Building blocks shared by the networks: the MLP of 200-node FCs and the conv/ReLU/max-pool encoder."""
+"""Building blocks shared by the networks: the MLP of 200-node FCs, the conv/ReLU/max-pool encoder, and
+the pick of a mixture's most-weighted component."""
 
 from __future__ import annotations
 
@@ -17,6 +18,12 @@ def mlp(in_dim: int, hidden: int, n_hidden: int, out_dim: int) -> nn.Sequential:
         width = hidden
     layers.append(nn.Linear(width, out_dim))
     return nn.Sequential(*layers)
+
+
+def most_weighted_mean(logits: torch.Tensor, means: torch.Tensor) -> torch.Tensor:
+    """(B, K) mixture logits, (B, K, D) component means → (B, D): each sample's most-weighted component's
+    mean (a fast stand-in for a mixture's mode; the gaze MDN and the action mixtures act on it)."""
+    return means[torch.arange(means.shape[0], device=means.device), logits.argmax(-1)]
 
 
 def stack_eyes(images: torch.Tensor) -> torch.Tensor:
