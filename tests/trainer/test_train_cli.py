@@ -17,6 +17,7 @@ from services.cli.main import main as m2r_main
 from tests.conftest import REPO, free_port, m2r_command
 from tests.trainer.conftest import POLICY, copy_home, episodes_of
 from trainer import profiles
+from trainer.dataset.build import split_episodes
 from trainer.policy import Policy
 from trainer.registry import signing, store
 
@@ -49,8 +50,16 @@ def test_m2r_train_smoke_publishes_a_verifiable_version(recorded_home: Path, tmp
     }
     assert loaded.provenance.profile == "smoke" and loaded.provenance.code_version
     cut = loaded.config["dataset"]  # the split travels with the version (robot-side evaluation uses it)
-    assert cut["rate_hz"] == 10.0 and cut["labels"] == "auto" and len(cut["val_episodes"]) == 1
-    assert sorted(cut["train_episodes"] + cut["val_episodes"]) == sorted(r.episode_uid for r in records)
+    assert cut["rate_hz"] == 10.0 and cut["labels"] == "auto" and cut["split_seed"] == 0
+    # the uids are random per recording, so the split's size is too (hash-stable, at least one val episode)
+    train_uids, val_uids = split_episodes(
+        [r.episode_uid for r in records], profiles.get_profile("smoke").val_fraction, 0
+    )
+    assert (sorted(cut["train_episodes"]), sorted(cut["val_episodes"])) == (
+        sorted(train_uids),
+        sorted(val_uids),
+    )
+    assert val_uids and train_uids
     rows = {r["network"]: r for r in result["networks"]}
     for name in ("GraspBottle.global", "GraspCap.global", "GraspCap.local", "Rotate.force"):
         assert rows[name]["split"] == "val"
