@@ -23,9 +23,11 @@ from pathlib import Path
 
 import torch
 
+from trainer import batch as K
 from trainer import dist
 from trainer.dataset.build import DEFAULT_RATE_HZ, Corpus, build_corpus
-from trainer.evaluate import baseline_metrics
+from trainer.dataset.torch_data import stat_name
+from trainer.evaluate import ACTION_KINDS, baseline_metrics
 from trainer.networks import network_record
 from trainer.normalization import Normalization
 from trainer.pipeline import TrainedPolicy, publish_policy, train_policy
@@ -78,23 +80,33 @@ class TrainOutcome:
 
 def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: list[SubtaskSpec]) -> Parent:
     """The version to fine-tune from: its weights for each network whose kind and config equal what this
-    profile builds (others start fresh), and its normalisation stats."""
+    profile builds (others start fresh), and its normalisation stats. A subtask whose gripper target
+    changed (trainer.gripper_target) starts its action nets and its action stats fresh."""
     root = store.models_root(home)
     version = aliases.resolve(root, policy, name)
     loaded = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
+    routes = loaded.config.get("subtasks", {})
+    retargeted = {
+        s.subtask
+        for s in specs
+        if routes.get(s.subtask, {}).get("gripper", "delta") != profile.gripper_mode(s.subtask)
+    }
     weights, skipped = {}, []
     for spec in specs:
         for role, net in spec.build(profile).items():
             net_name = spec.network_name(role)
             record = loaded.config["networks"].get(net_name)
             fresh = network_record(net)
-            if record is not None and {k: record[k] for k in ("kind", "config")} == json.loads(
+            same = record is not None and {k: record[k] for k in ("kind", "config")} == json.loads(
                 json.dumps(fresh)
-            ):
+            )
+            if same and not (spec.subtask in retargeted and net.kind in ACTION_KINDS):
                 weights[net_name] = loaded.weights[net_name]
             else:
                 skipped.append(net_name)
-    return Parent(version, weights, Normalization.from_dict(loaded.normalization), skipped)
+    stats = Normalization.from_dict(loaded.normalization).stats
+    kept = {k: v for k, v in stats.items() if k not in {stat_name(s, K.ACTION) for s in retargeted}}
+    return Parent(version, weights, Normalization(kept), skipped)
 
 
 def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str:

@@ -25,6 +25,7 @@ import torch
 from services.common.errors import ConfigError
 from services.kinematics.state import encode10
 from trainer import batch as K
+from trainer.gripper_target import action_from_target
 from trainer.networks.foveation import foveate, global_from_view
 from trainer.normalization import Normalization
 from trainer.policy_spec import SubtaskSpec
@@ -43,6 +44,7 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
                 "arm": s.arm,
                 "uses_wrench": s.uses_wrench,
                 "networks": {role: s.network_name(role) for role in s.roles},
+                "gripper": profile.gripper_mode(s.subtask),
             }
             for s in specs
         },
@@ -140,5 +142,7 @@ class Policy:
                 out = self._net(subtask, "global")(fovea, state, gaze)
             else:
                 raise ConfigError(f"version {self.version}: unknown route {route!r} for {subtask}")
-        action = self.norm.denormalize(self._stat(subtask, K.ACTION), out.cpu())[0].numpy().astype(np.float64)
+        predicted = self.norm.denormalize(self._stat(subtask, K.ACTION), out.cpu())[0].numpy()
+        # versions from before trainer.gripper_target predict the gripper's Δ
+        action = action_from_target(state7, predicted, spec.get("gripper", "delta"))
         return Action(action, route, None if gaze is None else gaze[0].cpu().numpy(), p_local)

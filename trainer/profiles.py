@@ -77,6 +77,9 @@ class Profile:
     # ours: (subtask, K) pairs: that subtask's action nets predict a K-component mixture over the action
     # (trainer.networks.action_mixture); the others, and every subtask by default, the paper's one action
     action_components: tuple[tuple[str, int], ...] = ()
+    # ours: the subtasks whose action nets predict the gripper's next opening instead of its Δ
+    # (trainer.gripper_target); none by default (the paper's Δ)
+    gripper_targets: tuple[str, ...] = ()
     # ours: the subtasks whose views have both arms painted out by their kinematics, in training and on the
     # robot alike (trainer.dataset.arm_mask); none by default
     arm_mask: ArmMask = field(default_factory=ArmMask)
@@ -91,6 +94,10 @@ class Profile:
     def components(self, subtask: str | None) -> int:
         """How many mixture components `subtask`'s action nets predict (0: one action)."""
         return dict(self.action_components).get(subtask, 0) if subtask else 0
+
+    def gripper_mode(self, subtask: str) -> str:
+        """What `subtask`'s action nets predict for the gripper: "target" or "delta"."""
+        return "target" if subtask in self.gripper_targets else "delta"
 
     def network_config(self, kind: str, *, with_wrench: bool = False, subtask: str | None = None):
         """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate), for

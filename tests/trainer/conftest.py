@@ -31,9 +31,16 @@ def normalization() -> Normalization:
 
 
 def make_version(
-    home: Path, *, subtasks=("GraspBottle",), ablation: str = "none", parent: str = "", profile=None
+    home: Path,
+    *,
+    subtasks=("GraspBottle",),
+    ablation: str = "none",
+    parent: str = "",
+    profile=None,
+    stats: Normalization | None = None,
 ) -> Path:
-    """A signed version (smoke profile unless given) of freshly initialised networks under home/models."""
+    """A signed version (smoke profile unless given) of freshly initialised networks under home/models;
+    policy-wide normalisation stats of random data unless `stats` are given."""
     torch.manual_seed(0)
     profile = profile or get_profile("smoke")
     specs = policy_specs(ablation, tuple(subtasks))
@@ -46,7 +53,7 @@ def make_version(
         POLICY,
         networks,
         signer=signing.load_or_create_signer(home / "keys"),
-        normalization=normalization().to_dict(),
+        normalization=(stats or normalization()).to_dict(),
         metrics={f"{n}/val_loss": 0.5 for n in networks},
         provenance=store.Provenance(
             shards=[store.ShardRef("ep-0001", "station-a", "ab" * 32)],

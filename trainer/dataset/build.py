@@ -256,7 +256,8 @@ def build_corpus(
     for s in subtasks:
         if not len(tables[s]["train"]):
             raise DatasetError(f"{s}: no training steps (episodes: {len(uid_list)}; {'; '.join(notes[-3:])})")
-    fitted = fit_normalization({s: tables[s]["train"] for s in subtasks})
+    gripper = {s: profile.gripper_mode(s) for s in subtasks}
+    fitted = fit_normalization({s: tables[s]["train"] for s in subtasks}, gripper)
     if normalization is not None:  # keep the given stats wherever they cover a fitted one
         kept = {k: v for k, v in normalization.stats.items() if k in fitted.stats}
         normalization = Normalization({**fitted.stats, **kept})
@@ -272,7 +273,13 @@ def build_corpus(
             phase = np.concatenate(phases[s][split])
             known = np.concatenate(known_flags[s][split])
             out[s] = StepDataset(
-                table, normalization, profile.fovea_size, phase, known, global_size=profile.global_size
+                table,
+                normalization,
+                profile.fovea_size,
+                phase,
+                known,
+                global_size=profile.global_size,
+                gripper=gripper[s],
             )
     used = {uid for s in subtasks for uid in sources[s]}
     return Corpus(

@@ -17,6 +17,7 @@ from services.kinematics.state import encode10
 from trainer import batch as K
 from trainer.dataset.augment import GazeViews, StateNoise
 from trainer.dataset.steps import StepTable
+from trainer.gripper_target import network_target
 from trainer.networks.foveation import foveate, global_from_view
 from trainer.normalization import Normalization
 
@@ -43,22 +44,25 @@ def resolve_stat(normalization: Normalization, subtask: str, key: str) -> str:
 STATE_MIN_STD = np.array([0.01] * 3 + [0.1] * 6 + [0.005])
 
 
-def fit_normalization(tables: dict[str, StepTable]) -> Normalization:
-    """Per-subtask stats of state (encode10), action and wrench, from (training) tables."""
+def fit_normalization(tables: dict[str, StepTable], gripper: dict[str, str] | None = None) -> Normalization:
+    """Per-subtask stats of state (encode10), action (what the nets learn: `gripper` mode per subtask,
+    trainer.gripper_target; "delta" by default) and wrench, from (training) tables."""
     arrays, floors = {}, {}
     for subtask, table in tables.items():
         if not len(table):
             continue
         arrays[stat_name(subtask, K.STATE)] = encode10(table.state7)
         floors[stat_name(subtask, K.STATE)] = STATE_MIN_STD
-        arrays[stat_name(subtask, K.ACTION)] = table.action7
+        mode = (gripper or {}).get(subtask, "delta")
+        arrays[stat_name(subtask, K.ACTION)] = network_target(table.state7, table.action7, mode)
         arrays[stat_name(subtask, K.WRENCH)] = table.wrench.reshape(-1, table.wrench.shape[-1])
     return Normalization.fit(arrays, floors)
 
 
 class StepDataset(Dataset):
     """One subtask's steps; `phase` is (N,) float32 (1 local, 0 global), `phase_known` (N,) bool;
-    `global_size` the global views' side (the table's view size when None; else a divisor of it)."""
+    `global_size` the global views' side (the table's view size when None; else a divisor of it);
+    `gripper` what the action target holds for the gripper (trainer.gripper_target)."""
 
     def __init__(
         self,
@@ -69,9 +73,11 @@ class StepDataset(Dataset):
         phase_known: np.ndarray | None = None,
         *,
         global_size: int | None = None,
+        gripper: str = "delta",
     ) -> None:
         n = len(table)
         self.table = table
+        self.gripper = gripper
         self.subtask = table.subtask
         self.normalization = normalization
         self.fovea_size = fovea_size
@@ -90,7 +96,8 @@ class StepDataset(Dataset):
             )
 
         self.state = norm(K.STATE, encode10(table.state7) if n else np.zeros((0, K.STATE_DIM)))
-        self.action = norm(K.ACTION, table.action7 if n else np.zeros((0, K.ACTION_DIM)))
+        target = network_target(table.state7, table.action7, gripper) if n else np.zeros((0, K.ACTION_DIM))
+        self.action = norm(K.ACTION, target)
         self.wrench = norm(K.WRENCH, table.wrench)
         ph = np.zeros(n, np.float32) if phase is None else np.asarray(phase, np.float32)
         self.phase = torch.from_numpy(ph.copy())
@@ -129,6 +136,7 @@ class StepDataset(Dataset):
             self.phase.numpy(),
             self.phase_known.numpy(),
             global_size=self.global_size,
+            gripper=self.gripper,
         )
 
     def __len__(self) -> int:
@@ -156,13 +164,15 @@ class StepDataset(Dataset):
 
     def zero_motion_loss(self, indices: torch.Tensor | None = None) -> float:
         """The ℓ2 loss (mean over steps and the 7 action dims, normalised units, as the action nets'
-        loss) of predicting "no motion" (a raw Δ state of 0) for these steps."""
+        loss) of predicting "no motion" (a raw Δ state of 0; a gripper target: the opening held) for
+        these steps."""
         a = self.action if indices is None else self.action[indices]
         if not len(a):
             return float("nan")
+        rows = np.arange(len(self)) if indices is None else np.asarray(indices, dtype=np.int64)
+        still = network_target(self.table.state7[rows], np.zeros((len(rows), K.ACTION_DIM)), self.gripper)
         zero = self.normalization.normalize(
-            resolve_stat(self.normalization, self.subtask, K.ACTION),
-            torch.zeros(1, K.ACTION_DIM, dtype=torch.float64),
+            resolve_stat(self.normalization, self.subtask, K.ACTION), torch.from_numpy(still)
         ).to(torch.float32)
         return float(((a - zero) ** 2).mean())
 
@@ -202,7 +212,8 @@ class NoisyStates(Dataset):
         batch[K.STATE] = norm.normalize(self._state_stat, torch.from_numpy(encode10(state7))).to(
             torch.float32
         )
-        batch[K.ACTION] = norm.normalize(self._action_stat, torch.from_numpy(action7)).to(torch.float32)
+        target = network_target(state7, action7, self.base.gripper)  # the gripper's: the same opening
+        batch[K.ACTION] = norm.normalize(self._action_stat, torch.from_numpy(target)).to(torch.float32)
         return batch
 
 
