@@ -26,6 +26,7 @@ from trainer.registry import signing, store
 
 SMOKE = get_profile("smoke")
 TARGETED = dataclasses.replace(SMOKE, gripper_targets=("GraspCap",))
+DELTA = dataclasses.replace(SMOKE, gripper_targets=())  # the paper's
 
 
 def gripping_table():
@@ -102,7 +103,7 @@ def test_a_fine_tune_across_a_change_of_target_starts_that_subtasks_action_nets_
     specs = policy_specs("none", ("GraspCap",))
     same = load_parent(home, "bottle-cap", "latest", TARGETED, specs)
     assert not same.skipped and same.normalization.stats.keys() == stats.stats.keys()
-    changed = load_parent(home, "bottle-cap", "latest", SMOKE, specs)  # the paper's Δ now
+    changed = load_parent(home, "bottle-cap", "latest", DELTA, specs)
     assert sorted(changed.skipped) == ["GraspCap.global", "GraspCap.local"]
     assert {"GraspCap.gaze", "GraspCap.classifier"} <= changed.weights.keys()
     assert set(changed.normalization.stats) == {"GraspCap/state", "GraspCap/wrench"}
