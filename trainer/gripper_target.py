@@ -1,12 +1,13 @@
 """What a subtask's action nets predict for the gripper: its Δ, as the paper's nets do ("delta"), or the
-opening to command next ("target"; ours, per subtask: Profile.gripper_targets).
+opening to command next ("target"; ours, per subtask: Profile.gripper_targets; no profile uses it).
 
-Why (cpu profile, GraspCap, 120 demonstrations): the demonstrator hovers 30 mm above the cap, pre-closes,
-descends, then closes, so the gripper's Δ is 0 on most of the local net's steps and -6..-9 mm on a few.
-A regression of that Δ from the fovea predicted a small closing (-1..-3 mm) on every step from the hand-over
-on, and the robot, adding it up step after step, had closed its fingers on the cap's rim 10-20 mm above the
-grasp the demonstrator makes. An opening to command does not add up: an uncertain step commands a
-half-closed hand there, not one that keeps closing.
+Why try it (cpu profile, GraspCap, 120 demonstrations): the demonstrator hovers 30 mm above the cap,
+pre-closes, descends, then closes, so the gripper's Δ is 0 on most of the local net's steps and -6..-9 mm
+on a few. A regression of that Δ from the fovea predicted a small closing (-1..-3 mm) on every step from
+the hand-over on, and the robot, adding it up, closed its fingers on the cap's rim 10-20 mm above the
+demonstrator's grasp. An opening to command does not add up. Measured (GraspCap from the hand-over, 50
+trials, Δ / target on the same split): 8/17, 10/10 and, on 240 demonstrations, 22/8: the target traded
+grasps on the rim for time-outs beside the cap, and the spread between runs outweighs it.
 
 The training target's slot 6 becomes state[6] + Δ[6] (the commanded opening of the next step); the robot
 turns a prediction back into a Δ against the opening it commands now (trainer.policy). Only the gripper:

@@ -20,10 +20,10 @@ it finds the target and not the (human) hands (trainer.dataset.augment; ours, no
 profile paints both arms out of GraspCap's and Rotate's views by their kinematics, in training and on the
 robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there, and its Rotate net
 predicts a mixture over the action instead of one action (`action_components`,
-trainer.networks.action_mixture; ours): a regression averaged "turn on" and "let go" into a slip; its
-GraspCap nets predict the gripper's opening to command instead of its Δ (`gripper_targets`,
-trainer.gripper_target; ours): summed step by step, a Δ's small bias closed the fingers on the cap's rim.
-The cpu and smoke profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
+trainer.networks.action_mixture; ours): a regression averaged "turn on" and "let go" into a slip. A
+profile may also have a subtask's nets predict the gripper's opening to command instead of its Δ
+(`gripper_targets`, trainer.gripper_target; ours; none does: measured in the README). The cpu and smoke
+profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 `network_config(kind)` turns a profile into a network's config dataclass.
 """
@@ -216,10 +216,9 @@ PROFILES: dict[str, Profile] = {
         # Rotate, 50 trials from the hand-over, 120 demonstrations: 18/50 with the regression, 40/50 with
         # a 5-component mixture over the action
         action_components=(("Rotate", 5),),
-        # GraspCap from the hand-over, 50 trials, 120 demonstrations, the same split, scored with the
-        # grasp's height check: 8/50 with the gripper's Δ (on the cap's rim or beside it), 17/50 with the
-        # opening to command (trainer.gripper_target)
-        gripper_targets=("GraspCap",),
+        # GraspCap keeps the paper's gripper Δ: from the hand-over, 50 trials, scored with the grasp's
+        # height check, Δ / opening to command (trainer.gripper_target) on the same split: 8/17 (120
+        # demonstrations), 10/10 (120, --seed 1), 22/8 (240): the spread between runs, not the target
         # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:
         # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask). GraspBottle
         # (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked (the right gripper's top is
@@ -250,7 +249,6 @@ PROFILES: dict[str, Profile] = {
         wrench_history=2,
         force_gripper=True,
         action_components=(("Rotate", 2),),
-        gripper_targets=("GraspCap",),  # as the cpu profile, so the end-to-end tests run it
         transformer_d_model=16,
         transformer_heads=2,
         transformer_layers=1,
