@@ -10,6 +10,9 @@ global_size, the foveae are cut from the view itself (trainer.profiles).
     force    gaze MDN → fovea → force net(fovea, F/T window)
     no_gaze  no-gaze net(global view, state[, F/T window])
 
+A subtask whose nets predict the gripper's opening to command ("gripper": "target", trainer.gripper_target)
+has it turned back into a Δ against state7's opening, so every route hands the robot a Δ.
+
     policy_config(specs, profile) → the "subtasks"/"image" part of config.json (trainer side)
     Policy(model_version).act(subtask, view, state7, wrench) → Action (robot side)
 """
