@@ -104,9 +104,13 @@ class Policy:
         view: torch.Tensor,
         state7: np.ndarray,
         wrench: np.ndarray | None = None,
+        *,
+        gaze: np.ndarray | None = None,
+        route: str | None = None,
     ) -> Action:
         """One step. view (E, 3, V, V) float in [0, 1] (V = view_size); state7 (7,) raw; wrench (T, 12)
-        raw."""
+        raw. For diagnosis (services.robot.gap): `gaze` (E, 2), normalised, cuts the foveae there instead of
+        where the gaze MDN looks; `route` "local" or "global" overrides a dual subtask's classifier."""
         if subtask not in self.subtasks:
             raise ConfigError(
                 f"version {self.version} has no policy for {subtask!r}; has {', '.join(self.subtasks)}"
@@ -128,15 +132,20 @@ class Policy:
             ft = self.norm.normalize(
                 self._stat(subtask, K.WRENCH), torch.as_tensor(wrench, dtype=torch.float32)[None]
             ).to(self.device)
-        route, gaze, p_local = spec["route"], None, None
+        if route not in (None, "local", "global") or (route is not None and spec["route"] != "dual"):
+            raise ValueError(f"{subtask}: route {route!r} cannot be chosen (its route is {spec['route']})")
+        chosen, route, p_local = route, spec["route"], None
         if route == "no_gaze":
-            out = self._net(subtask, "no_gaze")(whole, state, ft)
+            out, gaze = self._net(subtask, "no_gaze")(whole, state, ft), None
         else:
-            gaze = self._net(subtask, "gaze").predict(whole)  # (1, E, 2)
+            if gaze is None:
+                gaze = self._net(subtask, "gaze").predict(whole)  # (1, E, 2)
+            else:
+                gaze = torch.as_tensor(np.asarray(gaze), dtype=torch.float32, device=self.device)[None]
             fovea = foveate(view, gaze, self.fovea_size)  # (1, E, 3, F, F)
             if route == "dual":
                 p_local = torch.sigmoid(self._net(subtask, "classifier")(fovea)).item()
-                route = "local" if p_local > LOCAL_THRESHOLD else "global"
+                route = chosen or ("local" if p_local > LOCAL_THRESHOLD else "global")
             if route == "force":
                 out = self._net(subtask, "force")(fovea, ft, state)
             elif route == "local":

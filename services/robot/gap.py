@@ -14,6 +14,12 @@ Per subtask it reports the gaze MDN's distance to the recorded gaze (px of a 256
 error against the demonstration's next step (mean squared, in units of the version's action std), on
 each view, and how often the two runs took the same route (global or local). The networks learn from
 the master alone; the twin's views are only looked at, never trained on.
+
+For a subtask with a local net it also reports how much that net steers to the fovea's centre rather than
+to what the fovea shows: on the master's view, its fovea cut FOVEA_SHIFT_PX pixels (of the version's view)
+beside the recorded gaze, in each of ±x and ±y, against cut at the gaze; the mean change of its position
+action, mm. A net that steered only by the scene would not move (the scene did not), one that steered
+only to the centre would move by the shift's size on the table.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import torch
 from services.robot.transitions import ACTING_ARM, SUBTASKS
 
 GAZE_PX = 256  # gaze errors in px of a 256² view, as everywhere in m2r
+FOVEA_SHIFT_PX = 2
 
 
 @dataclass
@@ -41,6 +48,7 @@ class SubtaskGap:
     action_sq_twin: list[float] = field(default_factory=list)
     same_route: list[bool] = field(default_factory=list)
     state_error_mm: list[float] = field(default_factory=list)  # twin vs demonstration, acting arm
+    fovea_pull_mm: list[float] = field(default_factory=list)  # the local net's steps on the master's view
 
     def summary(self) -> dict[str, float | None]:
         def med(xs):
@@ -62,6 +70,7 @@ class SubtaskGap:
             "action_mse_twin": mean(self.action_sq_twin),
             "same_route": mean(self.same_route),
             "state_error_mm_max": max(self.state_error_mm, default=0.0),
+            "fovea_pull_mm_mean": mean(self.fovea_pull_mm),
         }
 
 
@@ -88,14 +97,15 @@ class GapReport:
             "demonstrations (the twin driven to the recorded states; the same policy on each view):",
             "",
             "| subtask | steps | gaze px, master views | gaze px, twin views | action MSE, master | "
-            "action MSE, twin | same route |",
-            "|---|---|---|---|---|---|---|",
+            f"action MSE, twin | same route | local net moved by a {FOVEA_SHIFT_PX} px fovea shift |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for s, g in self.subtasks.items():
             m = g.summary()
             if not m["steps"]:
-                rows.append(f"| {s} | 0 | — | — | — | — | — |")
+                rows.append(f"| {s} | 0 | — | — | — | — | — | — |")
                 continue
+            pull = "—" if m["fovea_pull_mm_mean"] is None else f"{m['fovea_pull_mm_mean']:.2f} mm"
             gaze = {
                 view: "—" if m[f"gaze_px_{view}_median"] is None else
                 f"{m[f'gaze_px_{view}_median']:.1f} (p90 {m[f'gaze_px_{view}_p90']:.1f})"
@@ -103,9 +113,14 @@ class GapReport:
             }  # fmt: skip
             rows.append(
                 f"| {s} | {m['steps']} | {gaze['master']} | {gaze['twin']} | {m['action_mse_master']:.3f} | "
-                f"{m['action_mse_twin']:.3f} | {100 * m['same_route']:.0f} % |"
+                f"{m['action_mse_twin']:.3f} | {100 * m['same_route']:.0f} % | {pull} |"
             )
-        rows += ["", "gaze: median distance to the recorded gaze (px at 256²); action MSE in action stds²."]
+        rows += [
+            "",
+            "gaze: median distance to the recorded gaze (px at 256²); action MSE in action stds²;",
+            "fovea shift: how far the local net's position action moved with its fovea cut beside the"
+            " recorded gaze (mean, mm).",
+        ]
         return "\n".join(rows)
 
 
@@ -187,9 +202,35 @@ def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap)
     gap.action_sq_master.append(float(np.mean(((on_master.action7 - demo) / std) ** 2)))
     gap.action_sq_twin.append(float(np.mean(((on_twin.action7 - demo) / std) ** 2)))
     gap.same_route.append(on_master.route == on_twin.route)
+    if policy.subtasks[subtask]["route"] == "dual":
+        pull = fovea_pull_mm(policy, subtask, master_view, table.state7[k], table.gaze[k], loaded.view_size)
+        if pull is not None:
+            gap.fovea_pull_mm.append(pull)
     gap.state_error_mm.append(float(np.abs(obs.state7[arm][:3] - table.state7[k][:3]).max() * 1000))
     if on_master.gaze is not None:
         recorded = np.asarray(table.gaze[k], dtype=np.float64)
         half = GAZE_PX / 2
         gap.gaze_px_master.append(float(np.linalg.norm((on_master.gaze - recorded) * half, axis=-1).mean()))
         gap.gaze_px_twin.append(float(np.linalg.norm((on_twin.gaze - recorded) * half, axis=-1).mean()))
+
+
+def fovea_pull_mm(policy, subtask: str, view: torch.Tensor, state7, gaze, view_size: int) -> float | None:
+    """The local net's position action moved by cutting its fovea FOVEA_SHIFT_PX beside `gaze` (mean of
+    ±x, ±y; mm), on a step where the classifier picks it at `gaze`; None on the global net's steps."""
+    gaze = np.asarray(gaze, dtype=np.float64)
+    at = policy.act(subtask, view, state7, gaze=gaze)
+    if at.route != "local":
+        return None
+    step = 2.0 * FOVEA_SHIFT_PX / view_size  # normalised image coordinates span 2
+    moved = [
+        np.linalg.norm(
+            policy.act(subtask, view, state7, gaze=gaze + d, route="local").action7[:3] - at.action7[:3]
+        )
+        for d in (
+            np.array([step, 0.0]),
+            np.array([-step, 0.0]),
+            np.array([0.0, step]),
+            np.array([0.0, -step]),
+        )
+    ]
+    return 1000.0 * float(np.mean(moved))

@@ -4,8 +4,9 @@
 
 Drives the twin along the version's validation demonstrations and runs the policy on the master's
 recorded view and on the twin's view of the same state (services/robot/gap.py): the gaze MDN's error
-and the action error on each, per subtask. Open loop and fast (about 2 s an episode on one core); what
-it shows is the visual gap alone, before closed loop compounds it.
+and the action error on each, per subtask, and how far a local net steers to its fovea's centre. Open
+loop and fast (about 3 s an episode on one core); what it shows is the visual gap alone, before closed
+loop compounds it.
 Exit status: 0 done; 1 the version does not verify; 2 bad usage, or no such policy or version.
 """
 

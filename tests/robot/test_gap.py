@@ -31,7 +31,7 @@ def test_gap_drives_the_twin_along_a_validation_demonstration_and_scores_both_vi
     code = m2r_main(["gap", "--policy", "latest", "--home", str(home), "--episodes", "3", "--json", str(out)])
     assert code == 0
     table = capsys.readouterr().out
-    assert "| GraspCap |" in table and "gaze px, twin views" in table
+    assert "| GraspCap |" in table and "gaze px, twin views" in table and "px fovea shift" in table
     report = json.loads(out.read_text())
     mv = store.load_version(home / "models" / POLICY / "v0001", signing.trusted_keys(home / "keys"))
     assert sorted(report["episodes"]) == sorted(mv.config["dataset"]["val_episodes"])  # its own split
@@ -49,6 +49,8 @@ def test_gap_drives_the_twin_along_a_validation_demonstration_and_scores_both_vi
         assert np.median(steps["state_error_mm"]) < 2.0
         assert len(steps["gaze_px_master"]) == n  # every subtask's policy has a gaze MDN
         assert steps["gaze_px_twin"] != steps["gaze_px_master"]  # the twin's views are its own renders
+        # only a subtask with a local net, on the steps its classifier gives that net
+        assert (len(steps["fovea_pull_mm"]) <= n) if subtask == "GraspCap" else not steps["fovea_pull_mm"]
 
     # the master-view figures are the policy's own outputs on the recorded steps
     table_ = episode_steps(eps[0], "GraspCap", rate_hz=10.0, **window)
@@ -67,3 +69,33 @@ def test_gap_refuses_bad_usage(tmp_path: Path, capsys) -> None:
     assert "--episodes must be at least 1" in capsys.readouterr().err
     assert m2r_main(["gap", "--policy", "latest", "--home", str(tmp_path)]) == 2
     assert "no policies" in capsys.readouterr().err
+
+
+def test_the_fovea_pull_is_zero_for_a_local_net_blind_to_its_fovea_and_not_for_a_seeing_one(
+    loaded_smoke,
+) -> None:
+    import pytest
+
+    from services.robot.gap import fovea_pull_mm
+
+    policy = loaded_smoke.policy
+    view, state7 = torch.rand(2, 3, 32, 32), np.array([0.4, 0.2, 0.2, 3.1, 0.0, 0.0, 0.05])
+    gaze = np.array([[0.1, -0.1], [0.05, -0.1]])
+    classifier = policy._net("GraspCap", "classifier")
+    last = [m for m in classifier.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.bias.fill_(-50.0)  # the classifier picks the global net: nothing to measure
+        assert fovea_pull_mm(policy, "GraspCap", view, state7, gaze, 32) is None
+        last.bias.fill_(50.0)  # now the local net
+        seeing = fovea_pull_mm(policy, "GraspCap", view, state7, gaze, 32)
+        assert seeing is not None and seeing > 0
+        # the overrides: the foveae cut at the given gaze, the route forced
+        at = policy.act("GraspCap", view, state7, gaze=gaze)
+        assert at.route == "local" and np.allclose(at.gaze, gaze, atol=1e-6)
+        assert policy.act("GraspCap", view, state7, gaze=gaze, route="global").route == "global"
+        with pytest.raises(ValueError, match="cannot be chosen"):
+            policy.act("GraspBottle", view, state7, route="local")
+        local = policy._net("GraspCap", "local")
+        for p in local.parameters():  # blind: a constant action whatever the fovea
+            p.zero_()
+        assert fovea_pull_mm(policy, "GraspCap", view, state7, gaze, 32) == 0.0
