@@ -219,8 +219,10 @@ PROFILES: dict[str, Profile] = {
         # GraspCap keeps the paper's gripper Δ: from the hand-over, 50 trials, scored with the grasp's
         # height check, Δ / opening to command (trainer.gripper_target) on the same split: 8/17 (120
         # demonstrations), 10/10 (120, --seed 1), 22/8 (240): the spread between runs, not the target
+        gripper_targets=(),
         # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:
-        # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask). GraspBottle
+        # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask; both scored before
+        # the height check). GraspBottle
         # (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked (the right gripper's top is
         # painted over as it reaches the bottle)
         arm_mask=ArmMask(subtasks=("GraspCap", "Rotate")),
