@@ -222,9 +222,8 @@ PROFILES: dict[str, Profile] = {
         gripper_targets=(),
         # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:
         # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask; both scored before
-        # the height check). GraspBottle
-        # (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked (the right gripper's top is
-        # painted over as it reaches the bottle)
+        # the height check). GraspBottle (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked
+        # (the right gripper's top is painted over as it reaches the bottle)
         arm_mask=ArmMask(subtasks=("GraspCap", "Rotate")),
         transformer_d_model=32,
         transformer_heads=4,
