@@ -1,13 +1,15 @@
 """3. Shard writing vs the disk: the ingest's MCAP writer against a plain sequential write of the same bytes.
 
 m2r: services.ingest.shard_writer.ShardWriter, as the ingest drives it: one `write` per accepted message
-(decoded beforehand, as validation does), then `finish` (metadata, summary, fsync, rename, directory
-fsync), for several episodes of the recorded master episode; its chunks are checksummed, compressed,
-hashed and written by the writer's shard I/O threads, as in the ingest. Baseline: the shard files it
-produced, read into memory first, written again with plain 1 MiB `write`s + fsync + close, one file per
-shard, into the same directory. The rate is shard bytes per second; runs alternate so both see the same
-load. CPU is measured per thread (the writing thread, the shard I/O threads); the profile runs with the
-chunk work inline on the writing thread, so one cProfile sees all of it.
+(decoded beforehand, as validation does) on one thread, then `finish` (the last chunks, metadata,
+summary, fsync, rename, directory fsync) on one of COMMIT_THREADS threads, as the ingest's CommitPool
+runs it, while the next episode is written; its chunks are checksummed, compressed, hashed and written
+by the writer's shard I/O threads, as in the ingest. The run ends when the last shard is durable.
+Baseline: the shard files it produced, read into memory first, written again with plain 1 MiB `write`s
++ fsync + close, one file per shard, into the same directory. The rate is shard bytes per second; runs
+alternate so both see the same load. CPU is measured per thread (the writing thread, the shard I/O
+threads, the commit threads); the profile runs with the chunk work and the finish inline on the
+writing thread, so one cProfile sees all of it.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import pstats
 import threading
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from bench.common import Report, Row, Table, bench_args, finish, paired_row
@@ -72,19 +75,30 @@ def _inline_io():
         shard_writer._io_pool = saved
 
 
-def write_mcap(directory: Path, episodes, chunk_bytes: int, profiler=None) -> tuple[float, list[Path]]:
+def write_mcap(
+    directory: Path, episodes, chunk_bytes: int, profiler=None, commit_threads: int | None = None
+) -> tuple[float, list[Path]]:
+    """Write every episode's shard; finish each on `commit_threads` threads (the ingest's CommitPool
+    count by default; 0: inline, for the profile). Returns the seconds until the last is durable."""
+    from services.ingest.commit import COMMIT_THREADS
     from services.ingest.shard_writer import ShardWriter, final_path, partial_path
 
-    paths = []
+    threads = COMMIT_THREADS if commit_threads is None else commit_threads
+    pending = []
     t0 = time.perf_counter()
     if profiler is not None:
         profiler.enable()
-    for uid, msgs in episodes:
-        w = ShardWriter(partial_path(directory, "disk", uid), chunk_bytes=chunk_bytes)
-        for stream, payload, message, seq, wall in msgs:
-            w.write(stream, payload, message, seq, wall)
-        shard = w.finish({"bench": "disk"}, final_path(directory, "disk", uid))
-        paths.append(shard.path)
+    with ThreadPoolExecutor(max(threads, 1), thread_name_prefix="bench-commit") as commits:
+        for uid, msgs in episodes:
+            w = ShardWriter(partial_path(directory, "disk", uid), chunk_bytes=chunk_bytes)
+            for stream, payload, message, seq, wall in msgs:
+                w.write(stream, payload, message, seq, wall)
+            final = final_path(directory, "disk", uid)
+            if threads:
+                pending.append(commits.submit(w.finish, {"bench": "disk"}, final))
+            else:
+                pending.append(w.finish({"bench": "disk"}, final))
+        paths = [(p.result() if threads else p).path for p in pending]
     if profiler is not None:
         profiler.disable()
     return time.perf_counter() - t0, paths
@@ -125,13 +139,14 @@ def main() -> None:
     episodes = _messages(rep, n_eps)
     payload = sum(len(m[1]) for _, msgs in episodes for m in msgs)
     root = args.work / "disk"
-    mcap_t, plain_t, shard_bytes, writer_cpu, io_cpu = [], [], 0, [], []
+    mcap_t, plain_t, shard_bytes, writer_cpu, io_cpu, commit_cpu = [], [], 0, [], [], []
     _io_cpu_s()  # starts the I/O threads outside the timing
     for r in range(reps):
-        c0, io0 = time.thread_time(), _io_cpu_s()
+        c0, io0, p0 = time.thread_time(), _io_cpu_s(), time.process_time()
         dt, paths = write_mcap(root / f"mcap{r}", episodes, chunk)
         writer_cpu.append(time.thread_time() - c0)
         io_cpu.append(_io_cpu_s() - io0)
+        commit_cpu.append(time.process_time() - p0 - writer_cpu[-1] - io_cpu[-1])  # the rest: commits
         blobs = [p.read_bytes() for p in paths]
         shard_bytes = sum(len(b) for b in blobs)
         mcap_t.append(dt)
@@ -140,7 +155,7 @@ def main() -> None:
             p.unlink()
     prof = cProfile.Profile()
     with _inline_io():
-        write_mcap(root / "profiled", episodes[:2], chunk, prof)
+        write_mcap(root / "profiled", episodes[:2], chunk, prof, commit_threads=0)
     mcap_s, plain_s = sorted(mcap_t)[reps // 2], sorted(plain_t)[reps // 2]
     report.add(
         paired_row(
@@ -167,10 +182,13 @@ def main() -> None:
                 "plain MB/s",
                 "writing thread CPU s",
                 "shard I/O CPU s",
+                "commit threads CPU s",
             ],
             [
-                [i + 1, m, p, shard_bytes / m / 1e6, shard_bytes / p / 1e6, w, io]
-                for i, (m, p, w, io) in enumerate(zip(mcap_t, plain_t, writer_cpu, io_cpu, strict=True))
+                [i + 1, m, p, shard_bytes / m / 1e6, shard_bytes / p / 1e6, w, io, c]
+                for i, (m, p, w, io, c) in enumerate(
+                    zip(mcap_t, plain_t, writer_cpu, io_cpu, commit_cpu, strict=True)
+                )
             ],
         )
     )
@@ -189,6 +207,13 @@ def main() -> None:
         )
     )
     w_cpu, i_cpu = sorted(writer_cpu)[reps // 2], sorted(io_cpu)[reps // 2]
+    c_cpu = sorted(commit_cpu)[reps // 2]
+    report.note(
+        f"CPU per MCAP run (medians): writing thread {w_cpu:.3f} s, shard I/O threads {i_cpu:.3f} s, commit "
+        f"threads {c_cpu:.3f} s (the last chunks of each shard, its summary, fsync) = "
+        f"{(w_cpu + i_cpu + c_cpu) / mcap_s:.0%} of one core over the {mcap_s:.3f} s run; the plain write "
+        "copies into the page cache and waits for the device."
+    )
     if mcap_s > plain_s / 0.80:
         python_share = sum(
             v for k, v in groups.items() if "Python" in k or k.startswith("ingest") or "framing" in k
@@ -199,12 +224,11 @@ def main() -> None:
         }
         report.note(
             f"Median MCAP run {mcap_s:.3f} s against {plain_s:.3f} s for the plain write of the same bytes: "
-            f"the writing thread used {w_cpu:.3f} s CPU (record framing per message) and the shard I/O "
-            f"threads {i_cpu:.3f} s (per chunk: SHA-256 {c_share['SHA-256 of the shard']:.0f} %, CRC32 "
+            f"the writing thread frames the records per message and the shard I/O and commit threads "
+            f"encode the chunks (SHA-256 {c_share['SHA-256 of the shard']:.0f} %, CRC32 "
             f"{c_share['CRC32 (mcap)']:.0f} %, zstd {c_share['zstd compression']:.0f} % of the profiled "
             f"time; Python {100 * python_share / total:.0f} %), on top of the disk time both pay "
-            f"(fsync {100 * groups.get('fsync', 0) / total:.0f} % of the profile); the plain write "
-            "only copies into the page cache and waits for the device."
+            f"(fsync {100 * groups.get('fsync', 0) / total:.0f} % of the profile)."
         )
     finish(report, args)
 
