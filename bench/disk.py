@@ -126,9 +126,10 @@ def main() -> None:
     args = bench_args(__doc__.splitlines()[0])
     report = Report("disk", "Shard writing vs the disk")
     report.how = (
-        "The ingest's ShardWriter (write per message, finish = summary + fsync + rename + dir fsync) on the "
-        "recorded master episode, against a plain 1 MiB-block sequential write + fsync of the very bytes "
-        "it produced, same directory, alternated."
+        "The ingest's ShardWriter (write per message on one thread; finish = last chunks + summary + "
+        "fsync + rename + dir fsync on the commit threads, as the ingest's CommitPool runs it, while the "
+        "next episode is written) on the recorded master episode, against a plain 1 MiB-block sequential "
+        "write + fsync of the very bytes it produced, same directory, alternated."
     )
     from services.ingest.settings import IngestSettings
 
