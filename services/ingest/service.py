@@ -9,8 +9,9 @@
 Receiving: the demo-stream subscriber uses a Zenoh FIFO channel, not a Python callback: Zenoh's own
 threads put samples in it without taking the GIL, and the writer thread takes whatever is there with
 `try_recv` (up to BATCH_MAX_SAMPLES / BATCH_MAX_BYTES), hands the batch to the Ingestor, and when the
-channel runs dry waits on the inbox for POLL_MIN_S (POLL_MAX_S once nothing came for IDLE_AFTER_S), so
-one wake-up serves every sample that arrived meanwhile; an inbox item ends the wait at once. A full
+channel runs dry waits on the inbox until POLL_MIN_S after its last wake-up (POLL_MAX_S once nothing came
+for IDLE_AFTER_S), so one wake-up serves every sample that arrived meanwhile and a pass that took that
+long (a burst) drains again at once; an inbox item ends the wait at once. A full
 channel blocks Zenoh's delivery thread, which pushes back through the router to the masters' BLOCK
 publishers: nothing is dropped.
 
@@ -230,6 +231,7 @@ class IngestService:
         next_tick = next_status = last_sample_s = 0.0
         try:
             while not self._stop.is_set():
+                woke = time.monotonic()
                 for item in self._inbox.drain():
                     self._guarded(type(item).__name__, ingestor.handle, item)
                 batch, full = self._drain_samples()
@@ -244,8 +246,12 @@ class IngestService:
                     self._publish_status()
                 if batch:
                     last_sample_s = now
-                if not full:  # let samples gather: one wake-up per POLL_MIN_S at most under traffic
-                    self._inbox.wait(POLL_MIN_S if now - last_sample_s < IDLE_AFTER_S else POLL_MAX_S)
+                if not full:  # let samples gather: one wake-up per POLL_MIN_S at most under traffic,
+                    # counted from the last wake-up, so a pass that took that long drains again at once
+                    period = POLL_MIN_S if now - last_sample_s < IDLE_AFTER_S else POLL_MAX_S
+                    left = woke + period - time.monotonic()
+                    if left > 0:
+                        self._inbox.wait(left)
         finally:
             ingestor.shutdown()
 
