@@ -5,8 +5,12 @@ the cap through the left F/T sensor:
 
 - GraspBottle (right hand): a curved approach towards the bottle's side, a stop short of it with a small
   aiming error, a correction, the push in, a firm squeeze.
-- GraspCap (left hand): over the cap from above, a stop just above it with a small error, a correction,
-  the descent with a few millimetres of clearance per finger, a light squeeze.
+- GraspCap (left hand): over the cap from above, a stop 3 cm above it with a small error, a correction,
+  the descent, which drifts sideways (`cap_drift_m`) until a stop just above the cap
+  (`cap_check_height_m`), a last look and line-up, the rest of the descent with a few millimetres of
+  clearance per finger, a light squeeze. The drift gives the recordings states beside the cap at its
+  height with the movement that corrects them, the states a learned policy that misses by a few
+  millimetres finds itself in.
 - Rotate: wrist strokes about the bottle axis with regrasps until the cap is open. With F/T adaptation on,
   the squeeze grows with the torque felt about the tool axis, the stroke slows under high torque, and the
   next stroke starts with the squeeze that worked; off, the squeeze stays at its light start value.
@@ -37,6 +41,8 @@ class DemoConfig:
     aim_error_m: float = 0.004  # std of the error made before the corrective movement
     path_bulge_m: float = 0.03  # std of an approach path's sideways curvature
     cap_clearance_m: tuple[float, float] = (0.003, 0.005)  # per finger, when descending on the cap
+    cap_check_height_m: float = 0.022  # GraspCap: the descent stops this far above the grasp to look again
+    cap_drift_m: float = 0.005  # std of the sideways drift of the descent before that look (0: none)
     bottle_approach_deg: float = 35.0  # right hand's approach azimuth (world), ± jitter below
     bottle_approach_jitter_deg: float = 8.0
     bottle_squeeze_n: float = 20.0
@@ -238,7 +244,8 @@ class Demonstrator:
         self.cmd.gaze_target_m = cap.copy()
         axis = self.world.world_from_bottle()[:3, 2]
         yaw = math.radians(self.rng.uniform(-15.0, 15.0))
-        grasp = frame(cap + axis * self.rng.uniform(-0.001, 0.002), (math.cos(yaw), math.sin(yaw), 0), -axis)
+        along = self.rng.uniform(-0.001, 0.002)  # the grasp's height on the cap
+        grasp = frame(cap + axis * along, (math.cos(yaw), math.sin(yaw), 0), -axis)
         near = grasp.copy()
         near[:3, 3] += 0.03 * axis
         aimed = near.copy()
@@ -250,9 +257,22 @@ class Demonstrator:
         yield from self._grip(arm, 2 * (spec.cap_radius_m + clearance), self._seconds(0.2))
         yield from self._wait(self._seconds(0.2))
         near[:3, 3] = self._cap_target() + 0.03 * axis  # look again, then correct
-        grasp[:3, 3] = near[:3, 3] - 0.03 * axis + axis * (grasp[:3, 3] - cap) @ axis
+        grasp[:3, 3] = near[:3, 3] - 0.03 * axis + axis * along
         yield from self._move(arm, near, self._seconds(0.35))
-        yield from self._move(arm, grasp, self._seconds(0.55))
+        if cfg.cap_drift_m > 0:  # the hand drifts sideways on the way down; just above the cap it lines up
+            drift = self.rng.normal(0.0, cfg.cap_drift_m, 3)
+            drift -= (drift @ axis) * axis
+            low = grasp.copy()
+            low[:3, 3] += cfg.cap_check_height_m * axis + drift
+            yield from self._move(arm, low, self._seconds(0.35))
+            yield from self._wait(self._seconds(0.1))
+            grasp[:3, 3] = self._cap_target() + axis * along
+            low = grasp.copy()
+            low[:3, 3] += cfg.cap_check_height_m * axis
+            yield from self._move(arm, low, self._seconds(0.25))
+            yield from self._move(arm, grasp, self._seconds(0.3))
+        else:
+            yield from self._move(arm, grasp, self._seconds(0.55))
         yield from self._grip(arm, self._cap_squeeze_command(cfg.cap_squeeze_n), self._seconds(0.35))
         yield from self._wait(self._seconds(0.3))
         self._pedal("GraspCap", "end")

@@ -61,16 +61,15 @@ def test_twin_replay_is_deterministic(master_episode: list) -> None:
     np.testing.assert_array_equal(first.world.data.qpos, second.world.data.qpos)
 
 
-def test_no_mujoco_warnings_over_ten_simulated_seconds_in_either_variant(master_episode: list) -> None:
+def test_no_mujoco_warnings_over_a_whole_episode_in_either_variant(master_episode: list) -> None:
     with SimRig(RigConfig(render=False)) as rig:
         for _sample in rig.episode(SEED):
-            if rig.world.time_s >= 10.0:
-                break
-        assert rig.world.time_s >= 10.0
+            pass
+        assert rig.world.time_s >= 8.0  # every subtask, contacts included
         assert not any(rig.world.warning_counts().values()), rig.world.warning_counts()
     twin = TwinReplayer("A")
     twin.replay(_recording_of(master_episode))
-    assert twin.world.time_s >= 10.0
+    assert twin.world.time_s >= 8.0
     assert not any(twin.world.warning_counts().values()), twin.world.warning_counts()
 
 

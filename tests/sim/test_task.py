@@ -113,3 +113,40 @@ def test_the_calibrated_replay_succeeds_and_corrects_the_sag(
     target = twin.target("left", rec.joints["left"][-1].q_rad)
     good = TwinReplayer("A", cal).target("left", rec.joints["left"][-1].q_rad)
     assert 0.012 < target[2, 3] - good[2, 3] < 0.03
+
+
+def _cap_descent_offsets_mm(config: DemoConfig, seed: int) -> tuple[np.ndarray, dict]:
+    """The left tip's distance from the cap's axis (mm) at each encoder tick of GraspCap while it is below
+    the stop 3 cm above the grasp (the first correction done), and the episode's outcome."""
+    from services.sim.samples import PedalEvent, TruthSample
+
+    offsets, in_grasp_cap, outcome = [], False, None
+    with SimRig(RigConfig(render=False, demo=config)) as rig:
+        w = rig.world
+        for sample in rig.episode(seed):
+            if isinstance(sample, PedalEvent) and sample.subtask == "GraspCap":
+                in_grasp_cap = sample.kind == "start"
+            elif isinstance(sample, TruthSample) and in_grasp_cap:
+                axis = w.world_from_bottle()[:3, 2]
+                d = sample.world_from_tip_mocap["left"][:3, 3] - w.world_cap_centre_m()
+                height = d @ axis
+                if 0.0 < height < 0.026:
+                    offsets.append(1e3 * np.linalg.norm(d - height * axis))
+            elif isinstance(sample, EpisodeEnd):
+                outcome = sample.outcome
+    return np.asarray(offsets), outcome
+
+
+def test_the_cap_descent_drifts_beside_the_cap_and_is_lined_up_before_the_grasp() -> None:
+    """With the drift the hand passes a few mm beside the cap's axis just above it and still grasps the cap
+    (the recordings hold the correction); without it the whole descent stays on the axis."""
+    drifting, outcome = _cap_descent_offsets_mm(DemoConfig(cap_drift_m=0.008), SEED_DRIFT)
+    assert outcome.cumulative()["GraspCap"], outcome.reason
+    straight, outcome = _cap_descent_offsets_mm(DemoConfig(cap_drift_m=0.0), SEED_DRIFT)
+    assert outcome.cumulative()["GraspCap"], outcome.reason
+    assert straight.max() < 3.0  # perception noise and servo lag only
+    assert drifting.max() > straight.max() + 3.0
+    assert drifting[-5:].max() < 3.0  # lined up again by the grasp
+
+
+SEED_DRIFT = 4
