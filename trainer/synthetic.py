@@ -155,6 +155,9 @@ def main(argv: list[str] | None = None) -> int:
                 "best_epoch": result.best_epoch,
             }
             (args.out / "result.json").write_text(json.dumps(summary, indent=1))
+        # every rank here before any leaves the group: a rank tearing its gloo pairs down while rank 0
+        # still writes made rank 0 abort at exit under load (as train_cli does)
+        dist.barrier()
     finally:
         dist.shutdown()
     return 0
