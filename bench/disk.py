@@ -84,24 +84,27 @@ def write_mcap(
     from services.ingest.shard_writer import ShardWriter, final_path, partial_path
 
     threads = COMMIT_THREADS if commit_threads is None else commit_threads
-    pending = []
+    commits = ThreadPoolExecutor(threads, thread_name_prefix="bench-commit") if threads else None
+    finished = []  # futures of CommittedShard, or CommittedShard when inline
     t0 = time.perf_counter()
     if profiler is not None:
         profiler.enable()
-    with ThreadPoolExecutor(max(threads, 1), thread_name_prefix="bench-commit") as commits:
-        for uid, msgs in episodes:
-            w = ShardWriter(partial_path(directory, "disk", uid), chunk_bytes=chunk_bytes)
-            for stream, payload, message, seq, wall in msgs:
-                w.write(stream, payload, message, seq, wall)
-            final = final_path(directory, "disk", uid)
-            if threads:
-                pending.append(commits.submit(w.finish, {"bench": "disk"}, final))
-            else:
-                pending.append(w.finish({"bench": "disk"}, final))
-        paths = [(p.result() if threads else p).path for p in pending]
+    for uid, msgs in episodes:
+        w = ShardWriter(partial_path(directory, "disk", uid), chunk_bytes=chunk_bytes)
+        for stream, payload, message, seq, wall in msgs:
+            w.write(stream, payload, message, seq, wall)
+        final = final_path(directory, "disk", uid)
+        if commits is None:
+            finished.append(w.finish({"bench": "disk"}, final))
+        else:
+            finished.append(commits.submit(w.finish, {"bench": "disk"}, final))
+    shards = [f if commits is None else f.result() for f in finished]
     if profiler is not None:
         profiler.disable()
-    return time.perf_counter() - t0, paths
+    dt = time.perf_counter() - t0
+    if commits is not None:
+        commits.shutdown()
+    return dt, [s.path for s in shards]
 
 
 def write_plain(directory: Path, blobs: list[bytes], block: int = 1 << 20) -> float:
