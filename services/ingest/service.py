@@ -249,7 +249,7 @@ class IngestService:
                 if not full:  # let samples gather: one wake-up per POLL_MIN_S at most under traffic,
                     # counted from the last wake-up, so a pass that took that long drains again at once
                     period = POLL_MIN_S if now - last_sample_s < IDLE_AFTER_S else POLL_MAX_S
-                    left = woke + period - time.monotonic()
+                    left = woke + period - now
                     if left > 0:
                         self._inbox.wait(left)
         finally:

@@ -224,13 +224,9 @@ def fovea_pull_mm(policy, subtask: str, view: torch.Tensor, state7, gaze, view_s
     step = 2.0 * FOVEA_SHIFT_PX / view_size  # normalised image coordinates span 2
     moved = [
         np.linalg.norm(
-            policy.act(subtask, view, state7, gaze=gaze + d, route="local").action7[:3] - at.action7[:3]
+            policy.act(subtask, view, state7, gaze=gaze + step * np.array(d), route="local").action7[:3]
+            - at.action7[:3]
         )
-        for d in (
-            np.array([step, 0.0]),
-            np.array([-step, 0.0]),
-            np.array([0.0, step]),
-            np.array([0.0, -step]),
-        )
+        for d in ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
     ]
     return 1000.0 * float(np.mean(moved))
