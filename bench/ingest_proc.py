@@ -52,7 +52,8 @@ SHARD_IO = "shard I/O threads (CRC, zstd, SHA-256, writes)"
 COMMIT = "commit threads (fsync, rename, catalog, Ack)"
 
 
-def thread_cpu() -> list[tuple[int, str, float]]:
+def thread_cpu() -> list[tuple[int, str, float, float]]:
+    """(tid, name, CPU s, s spent runnable but waiting for a CPU: schedstat's run delay) per thread."""
     out = []
     for tid in os.listdir("/proc/self/task"):
         try:
@@ -60,7 +61,8 @@ def thread_cpu() -> list[tuple[int, str, float]]:
             comm = Path(f"{base}/comm").read_text().strip()
             stat = Path(f"{base}/stat").read_text()
             fields = stat[stat.rindex(")") + 2 :].split()
-            out.append((int(tid), comm, (int(fields[11]) + int(fields[12])) / CLK_TCK))
+            delay_ns = int(Path(f"{base}/schedstat").read_text().split()[1])
+            out.append((int(tid), comm, (int(fields[11]) + int(fields[12])) / CLK_TCK, delay_ns / 1e9))
         except (OSError, ValueError):
             continue
     return out
@@ -195,7 +197,7 @@ def main() -> None:
     if args.probe:
         watcher.start()
     io_tids = io_thread_native_ids()
-    cpu0 = {tid: (comm, cpu) for tid, comm, cpu in thread_cpu()}
+    cpu0 = {tid: (cpu, delay) for tid, _, cpu, delay in thread_cpu()}
     t0 = time.monotonic()
     print("ready", flush=True)
     for line in sys.stdin:
@@ -203,11 +205,14 @@ def main() -> None:
             break
     wall = time.monotonic() - t0
     threads = collections.Counter()
+    run_delay = collections.Counter()
     named = {writer_tid[0]: WRITER, **dict.fromkeys(io_tids, SHARD_IO)}
     named.update(dict.fromkeys(service._ingestor.commit_thread_native_ids, COMMIT))
-    for tid, comm, cpu in thread_cpu():
+    for tid, comm, cpu, delay in thread_cpu():
         name = named.get(tid) or THREAD_NAMES.get(comm, comm)
-        threads[name] += cpu - cpu0.get(tid, (comm, 0.0))[1]
+        cpu_before, delay_before = cpu0.get(tid, (0.0, 0.0))
+        threads[name] += cpu - cpu_before
+        run_delay[name] += delay - delay_before
     stop.set()
     service.stop()
     snap = service.counters.snapshot()
@@ -215,6 +220,7 @@ def main() -> None:
     out = {
         "wall_s": wall,
         "threads_cpu_s": dict(threads.most_common()),
+        "threads_run_delay_s": dict(run_delay),
         "messages_written": sum(s.messages_written for s in stations),
         "bytes_written": snap.bytes_written,
         "duplicates_dropped": sum(s.duplicates_dropped for s in stations),

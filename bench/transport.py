@@ -16,6 +16,7 @@ import statistics
 
 from bench.common import Report, Row, Table, bench_args, finish, paired_row, percentile, ratio_row
 from bench.fleet import run_ingest, run_raw
+from bench.ingest_proc import WRITER
 from bench.template import Template, ensure
 
 
@@ -114,16 +115,18 @@ def main() -> None:
     # Where the ingest's time goes: threads, then the writer thread's profile.
     ing = m2rs[len(m2rs) // 2]["ingest"]
     threads = ing["threads_cpu_s"]
-    writer_cpu = threads.get("writer thread (Python)", 0.0)
+    writer_cpu = threads.get(WRITER, 0.0)
     busy = m2rs[len(m2rs) // 2]["seconds"]
     total_cpu = sum(threads.values())
     msgs = m2rs[len(m2rs) // 2]["catalog"]["messages"]
+    delays = ing.get("threads_run_delay_s", {})
     report.tables.append(
         Table(
-            f"Ingest CPU by thread (unprofiled run, {busy:.2f} s first put → last Ack)",
-            ["thread", "CPU s", "% of the run", "µs per message"],
+            f"Ingest CPU by thread (unprofiled run, {busy:.2f} s first put → last Ack; runnable = ready to "
+            "run but waiting for a core, from /proc schedstat)",
+            ["thread", "CPU s", "% of the run", "µs per message", "runnable s"],
             [
-                [name, cpu, 100 * cpu / busy, 1e6 * cpu / max(msgs, 1)]
+                [name, cpu, 100 * cpu / busy, 1e6 * cpu / max(msgs, 1), delays.get(name, 0.0)]
                 for name, cpu in threads.items()
                 if cpu > 0
             ],
@@ -162,7 +165,9 @@ def main() -> None:
         f"I/O threads {io_us:.1f} µs (CRC32, zstd, SHA-256 and the writes of the shard, whose Foxglove "
         f"image channels copy every JPEG), Zenoh's rx threads {rx_us:.1f} µs; the raw "
         f"subscriber only takes the bytes ({raw_us:.1f} µs). With a whole core the writer thread alone "
-        f"would pass ~{ceiling / 1e3:.0f} k msg/s."
+        f"would pass ~{ceiling / 1e3:.0f} k msg/s. For every second of CPU it had, the writer thread spent "
+        f"{delays.get(WRITER, 0.0) / max(writer_cpu, 1e-9):.2f} s ready to run but waiting for a core "
+        "(schedstat): what it lacks is CPU, which the stations, the router and the neighbours share."
     )
     mc, rc = m2rs[len(m2rs) // 2]["cpu"], raws[len(raws) // 2]["cpu"]
     report.note(
