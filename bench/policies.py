@@ -35,17 +35,14 @@ def fresh_version(profile_name: str, seed: int = 0) -> FreshVersion:
     from trainer import batch as K
     from trainer.normalization import Normalization
     from trainer.policy import policy_config
-    from trainer.policy_spec import policy_specs
+    from trainer.policy_spec import fresh_networks, policy_specs
     from trainer.profiles import get_profile
     from trainer.registry.store import Provenance
 
     torch.manual_seed(seed)
     profile = get_profile(profile_name)
     specs = policy_specs()
-    networks = {}
-    for spec in specs:
-        for role, net in spec.build(profile).items():
-            networks[spec.network_name(role)] = net
+    networks = fresh_networks(specs, profile)
     dims = {K.STATE: K.STATE_DIM, K.ACTION: K.ACTION_DIM, K.WRENCH: len(K.WRENCH_CHANNELS)}
     norm = Normalization.fit({k: np.random.default_rng(seed).normal(size=(64, d)) for k, d in dims.items()})
     config = policy_config(specs, profile)

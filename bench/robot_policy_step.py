@@ -34,14 +34,14 @@ def build_version(home: Path, profile_name: str):
 
     from trainer.normalization import Normalization
     from trainer.policy import policy_config
-    from trainer.policy_spec import policy_specs
+    from trainer.policy_spec import fresh_networks, policy_specs
     from trainer.profiles import get_profile
     from trainer.registry import signing, store
 
     torch.manual_seed(0)
     profile = get_profile(profile_name)
     specs = policy_specs("none")
-    nets = {s.network_name(r): n for s in specs for r, n in s.build(profile).items()}
+    nets = fresh_networks(specs, profile)
     norm = Normalization.fit(
         {"state": torch.randn(64, 10), "action": torch.randn(64, 7) * 0.01, "wrench": torch.randn(64, 12)}
     )

@@ -16,7 +16,7 @@ mapped to raw Δ state and renormalised with the candidate's stats: both are sco
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -42,9 +42,12 @@ def role_indices(ds: StepDataset, spec: SubtaskSpec, role: str) -> torch.Tensor 
     return torch.nonzero(ds.phase == want).flatten()
 
 
-def baseline_metrics(specs: list[SubtaskSpec], data: Mapping[str, SubtaskData]) -> dict[str, float]:
+def baseline_metrics(
+    specs: list[SubtaskSpec], data: Mapping[str, SubtaskData], names: Collection[str] = ()
+) -> dict[str, float]:
     """Zero-motion and mean-action losses of every action network's validation steps (training steps
-    when a subtask has no validation split; the key then says train_)."""
+    when a subtask has no validation split; the key then says train_), under each ensemble member's name
+    among `names` too (member 0's alone without them)."""
     out: dict[str, float] = {}
     for spec in specs:
         d = data[spec.subtask]
@@ -55,9 +58,10 @@ def baseline_metrics(specs: list[SubtaskSpec], data: Mapping[str, SubtaskData]) 
             idx = role_indices(ds, spec, role)
             if idx is not None and not len(idx):
                 continue
-            name = spec.network_name(role)
-            out[f"{name}/{prefix}_zero_motion_loss"] = ds.zero_motion_loss(idx)
-            out[f"{name}/{prefix}_mean_action_loss"] = ds.mean_action_loss(idx)
+            zero, mean = ds.zero_motion_loss(idx), ds.mean_action_loss(idx)
+            for name in spec.member_names(role, names) or [spec.network_name(role)]:
+                out[f"{name}/{prefix}_zero_motion_loss"] = zero
+                out[f"{name}/{prefix}_mean_action_loss"] = mean
     return {k: v for k, v in out.items() if math.isfinite(v)}
 
 
@@ -140,15 +144,16 @@ def evaluate_networks(
         if normalization is not None and normalization.to_dict() != val.normalization.to_dict():
             inputs = val.renormalized(normalization)
         for role in spec.roles:
-            name = spec.network_name(role)
-            if name not in networks:
+            names = spec.member_names(role, networks)  # an ensemble's members each on their own
+            if not names:
                 continue
             idx = role_indices(val, spec, role)
             if idx is not None and not len(idx):
                 continue
-            value = score(networks[name], val, idx, inputs=inputs, batch_size=batch_size)
-            if math.isfinite(value):
-                out[name] = value
+            for name in names:
+                value = score(networks[name], val, idx, inputs=inputs, batch_size=batch_size)
+                if math.isfinite(value):
+                    out[name] = value
     return out
 
 

@@ -14,6 +14,7 @@ once the version is published), and adds the zero-motion baselines to the metric
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import logging
 import shutil
@@ -93,8 +94,9 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
     }
     weights, skipped = {}, []
     for spec in specs:
-        for role, net in spec.build(profile).items():
-            net_name = spec.network_name(role)
+        built = spec.build(profile).items()
+        for member, (role, net) in itertools.product(range(profile.members(spec.subtask)), built):
+            net_name = spec.network_name(role, member)
             record = loaded.config["networks"].get(net_name)
             fresh = network_record(net)
             same = record is not None and {k: record[k] for k in ("kind", "config")} == json.loads(
@@ -169,7 +171,8 @@ def run_training(request: TrainRequest) -> TrainOutcome:
         init_from=parent.weights if parent else None,
         progress=request.progress,
     )
-    metrics = {**trained.metrics, **baseline_metrics(trained.specs, corpus.subtask_data())}
+    baselines = baseline_metrics(trained.specs, corpus.subtask_data(), trained.networks)
+    metrics = {**trained.metrics, **baselines}
     trained.metrics = metrics
     return TrainOutcome(request, profile, corpus, trained, metrics, parent, run_dir, time.perf_counter() - t0)
 

@@ -6,12 +6,14 @@ writes one signed version holding all of them.
     path = publish_policy(trained, home, "bottle-cap", normalization=norm, provenance=prov)
 
 A subtask's datasets hold every step of that subtask in the batch contract (trainer.batch); in dual action
-the global and local nets see only their phase's steps. A dataset may expose `phase` (an (N,) tensor) so
-that selection does not have to read every step.
+the global and local nets see only their phase's steps. A subtask the profile trains as an ensemble
+(Profile.ensemble) has every network trained once per member, on the same data from its own seed. A
+dataset may expose `phase` (an (N,) tensor) so that selection does not have to read every step.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -31,6 +33,8 @@ from trainer.registry import signing, store
 
 log = logging.getLogger("m2r.trainer.pipeline")
 
+MEMBER_SEED_STRIDE = 1000  # an ensemble's member m trains at seed + m · stride (Profile.ensemble)
+
 
 @dataclass
 class SubtaskData:
@@ -47,7 +51,7 @@ class SubtaskData:
 class TrainedPolicy:
     profile: Profile
     specs: list[SubtaskSpec]
-    networks: dict[str, nn.Module]  # "<subtask>.<role>" → the network with its best epoch's weights
+    networks: dict[str, nn.Module]  # "<subtask>.<role>[.<member>]" → the network, its best epoch's weights
     results: dict[str, TrainResult] = field(repr=False)
     metrics: dict[str, float]  # "<subtask>.<role>/val_loss", "<subtask>.<role>/val_<metric>", ...
 
@@ -95,8 +99,9 @@ def train_policy(
     results: dict[str, TrainResult] = {}
     metrics: dict[str, float] = {}
     for spec in specs:
-        for role in spec.roles:
-            name = spec.network_name(role)
+        for member, role in itertools.product(range(profile.members(spec.subtask)), spec.roles):
+            name = spec.network_name(role, member)
+            member_seed = seed + MEMBER_SEED_STRIDE * member  # member 0 trains as a plain run would
             steps = spec.training_steps(role)
             source = data[spec.subtask]
             base = source.train
@@ -110,12 +115,12 @@ def train_policy(
                 raise ConfigError(f"{name}: no {steps} steps to train on")
             if val_set is not None and len(val_set) == 0:
                 val_set = None
-            seed_everything(seed)
+            seed_everything(member_seed)
             net = spec.build(profile)[role]
             if init_from and name in init_from:
                 net.load_state_dict(init_from[name], strict=True)
             ckpt = checkpoint_root / name if checkpoint_root is not None else None
-            cfg = loop_config(profile, name, seed=seed, epochs=epochs, progress=progress)
+            cfg = loop_config(profile, name, seed=member_seed, epochs=epochs, progress=progress)
             result = train(net, train_set, val_set, cfg, checkpoint_dir=ckpt, model_args=_record(net))
             net.load_state_dict(result.best_state)
             networks[name], results[name] = net, result

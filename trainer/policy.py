@@ -10,6 +10,9 @@ global_size, the foveae are cut from the view itself (trainer.profiles).
     force    gaze MDN → fovea → force net(fovea, F/T window)
     no_gaze  no-gaze net(global view, state[, F/T window])
 
+A subtask trained as an ensemble (Profile.ensemble) lists its members' networks in "members"; each
+member runs the whole chain above on the same step and the robot gets the mean of their actions.
+
 A subtask whose nets predict the gripper's opening to command ("gripper": "target", trainer.gripper_target)
 has it turned back into a Δ against state7's opening, so every route hands the robot a Δ.
 
@@ -48,6 +51,7 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
                 "uses_wrench": s.uses_wrench,
                 "networks": {role: s.network_name(role) for role in s.roles},
                 "gripper": profile.gripper_mode(s.subtask),
+                **_members(s, profile.members(s.subtask)),
             }
             for s in specs
         },
@@ -61,6 +65,13 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
         "arm_mask": profile.arm_mask.to_config(),
         "profile": profile.name,
     }
+
+
+def _members(spec: SubtaskSpec, k: int) -> dict[str, Any]:
+    """An ensemble's networks, member by member (member 0's are "networks"); nothing for a single set."""
+    if k == 1:
+        return {}
+    return {"members": [{role: spec.network_name(role, m) for role in spec.roles} for m in range(k)]}
 
 
 @dataclass
@@ -94,8 +105,14 @@ class Policy:
         scoped = f"{subtask}/{key}"
         return scoped if scoped in self.norm.stats else key
 
+    def members(self, subtask: str) -> list[dict[str, str]]:
+        """role → network name, per member of `subtask`'s ensemble (one member without an ensemble)."""
+        spec = self.subtasks[subtask]
+        return spec.get("members") or [spec["networks"]]
+
     def _net(self, subtask: str, role: str) -> torch.nn.Module:
-        return self.nets[self.subtasks[subtask]["networks"][role]]
+        """`subtask`'s network for `role` (member 0's in an ensemble)."""
+        return self.nets[self.members(subtask)[0][role]]
 
     @torch.no_grad()
     def act(
@@ -134,27 +151,44 @@ class Policy:
             ).to(self.device)
         if route not in (None, "local", "global") or (route is not None and spec["route"] != "dual"):
             raise ValueError(f"{subtask}: route {route!r} cannot be chosen (its route is {spec['route']})")
-        chosen, route, p_local = route, spec["route"], None
-        if route == "no_gaze":
-            out, gaze = self._net(subtask, "no_gaze")(whole, state, ft), None
-        else:
-            if gaze is None:
-                gaze = self._net(subtask, "gaze").predict(whole)  # (1, E, 2)
-            else:
-                gaze = torch.as_tensor(np.asarray(gaze), dtype=torch.float32, device=self.device)[None]
-            fovea = foveate(view, gaze, self.fovea_size)  # (1, E, 3, F, F)
-            if route == "dual":
-                p_local = torch.sigmoid(self._net(subtask, "classifier")(fovea)).item()
-                route = chosen or ("local" if p_local > LOCAL_THRESHOLD else "global")
-            if route == "force":
-                out = self._net(subtask, "force")(fovea, ft, state)
-            elif route == "local":
-                out = self._net(subtask, "local")(fovea)
-            elif route == "global":
-                out = self._net(subtask, "global")(fovea, state, gaze)
-            else:
-                raise ConfigError(f"version {self.version}: unknown route {route!r} for {subtask}")
+        if gaze is not None:
+            gaze = torch.as_tensor(np.asarray(gaze), dtype=torch.float32, device=self.device)[None]
+        # An ensemble's members each run the whole chain; the robot acts on the mean of their outputs.
+        members = self.members(subtask)
+        steps = [self._chain(spec, nets, view, whole, state, ft, gaze, route) for nets in members]
+        out = torch.stack([o for o, *_ in steps]).mean(dim=0)
         predicted = self.norm.denormalize(self._stat(subtask, K.ACTION), out.cpu())[0].numpy()
         # versions from before trainer.gripper_target predict the gripper's Δ
         action = action_from_target(state7, predicted, spec.get("gripper", "delta"))
-        return Action(action, route, None if gaze is None else gaze[0].cpu().numpy(), p_local)
+        routes = [r for _, r, _, _ in steps]
+        gazes = [g for _, _, g, _ in steps if g is not None]
+        p_locals = [p for *_, p in steps if p is not None]
+        return Action(
+            action,
+            max(routes, key=routes.count),  # the route most members took (member 0's on a tie)
+            torch.stack(gazes).mean(dim=0)[0].cpu().numpy() if gazes else None,
+            float(np.mean(p_locals)) if p_locals else None,
+        )
+
+    def _chain(self, spec, nets, view, whole, state, ft, gaze, chosen):
+        """One member's networks (role → name in `nets`) on one step: (normalised action, route, gaze,
+        the classifier's p(local) or None). `gaze` given: the foveae are cut there; `chosen`: the route."""
+        net = {role: self.nets[name] for role, name in nets.items()}
+        route, p_local = spec["route"], None
+        if route == "no_gaze":
+            return net["no_gaze"](whole, state, ft), route, None, None
+        if gaze is None:
+            gaze = net["gaze"].predict(whole)  # (1, E, 2)
+        fovea = foveate(view, gaze, self.fovea_size)  # (1, E, 3, F, F)
+        if route == "dual":
+            p_local = torch.sigmoid(net["classifier"](fovea)).item()
+            route = chosen or ("local" if p_local > LOCAL_THRESHOLD else "global")
+        if route == "force":
+            out = net["force"](fovea, ft, state)
+        elif route == "local":
+            out = net["local"](fovea)
+        elif route == "global":
+            out = net["global"](fovea, state, gaze)
+        else:
+            raise ConfigError(f"version {self.version}: unknown route {route!r}")
+        return out, route, gaze, p_local

@@ -6,13 +6,15 @@
     no-da      gaze → global         gaze → global                         gaze → force
     no-gaze    no_gaze               no_gaze                               no_gaze + F/T Transformer
 
-Roles name a network inside a subtask; a policy version stores each as "<subtask>.<role>". The acting arm
+Roles name a network inside a subtask; a policy version stores each as "<subtask>.<role>", and the further
+members of an ensemble (Profile.ensemble) as "<subtask>.<role>.<member>" (member 1, 2, ...). The acting arm
 is the right one for GraspBottle and the left one after (paper). No-DA follows the paper's wording "global
 and local actions are not distinguished": only GraspCap, the one dual-action subtask, changes.
 """
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Literal
 
@@ -50,8 +52,16 @@ class SubtaskSpec:
     def arm(self) -> str:
         return ARMS[self.subtask]
 
-    def network_name(self, role: str) -> str:
-        return f"{self.subtask}.{role}"
+    def network_name(self, role: str, member: int = 0) -> str:
+        """ "<subtask>.<role>"; the further members of an ensemble (Profile.ensemble) add ".<member>"."""
+        return f"{self.subtask}.{role}" if member == 0 else f"{self.subtask}.{role}.{member}"
+
+    def member_names(self, role: str, present: Collection[str]) -> list[str]:
+        """`role`'s networks among `present`, member 0 first, as many members as are there in a row."""
+        names = []
+        while (name := self.network_name(role, len(names))) in present:
+            names.append(name)
+        return names
 
     def kind(self, role: str) -> str:
         return ROLE_KINDS[role]
@@ -90,6 +100,16 @@ def subtask_spec(subtask: str, ablation: str = "none") -> SubtaskSpec:
     if subtask == "Rotate" and ablation != "no-force":
         return SubtaskSpec(subtask, ablation, "force", ("gaze", "force"), True)
     return SubtaskSpec(subtask, ablation, "global", ("gaze", "global"), False)
+
+
+def fresh_networks(specs: list[SubtaskSpec], profile: Profile) -> dict[str, nn.Module]:
+    """Freshly initialised networks of every subtask, every ensemble member's too, by network name."""
+    return {
+        spec.network_name(role, member): net
+        for spec in specs
+        for member in range(profile.members(spec.subtask))
+        for role, net in spec.build(profile).items()
+    }
 
 
 def policy_specs(ablation: str = "none", subtasks: tuple[str, ...] = SUBTASKS) -> list[SubtaskSpec]:

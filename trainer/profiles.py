@@ -25,6 +25,9 @@ profile may also have a subtask's nets predict the gripper's opening to command 
 (`gripper_targets`, trainer.gripper_target; ours; none does: measured in the README). The cpu and smoke
 profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
+A profile may train a subtask's networks K times from K seeds and have the robot act on the mean of the
+K chains' actions (`ensemble`, trainer.pipeline and trainer.policy; ours; none does: measured in the
+README).
 `network_config(kind)` turns a profile into a network's config dataclass.
 """
 
@@ -82,6 +85,9 @@ class Profile:
     # ours: the subtasks whose action nets predict the gripper's next opening instead of its Δ
     # (trainer.gripper_target); none by default (the paper's Δ)
     gripper_targets: tuple[str, ...] = ()
+    # ours: (subtask, K) pairs: that subtask's networks are trained K times on the same data from K seeds,
+    # and the robot acts on the mean of the K members' actions (trainer.policy); one set by default
+    ensemble: tuple[tuple[str, int], ...] = ()
     # ours: the subtasks whose views have both arms painted out by their kinematics, in training and on the
     # robot alike (trainer.dataset.arm_mask); none by default
     arm_mask: ArmMask = field(default_factory=ArmMask)
@@ -92,10 +98,17 @@ class Profile:
                 f"profile {self.name!r}: view {self.view_size} px must be a multiple of the global view's "
                 f"{self.global_size} px and hold the {self.fovea_size} px fovea"
             )
+        for subtask, k in self.ensemble:
+            if k < 1:
+                raise ConfigError(f"profile {self.name!r}: {subtask}'s ensemble needs a member, got {k}")
 
     def components(self, subtask: str | None) -> int:
         """How many mixture components `subtask`'s action nets predict (0: one action)."""
         return dict(self.action_components).get(subtask, 0) if subtask else 0
+
+    def members(self, subtask: str) -> int:
+        """How many times `subtask`'s networks are trained (an ensemble's members; 1: no ensemble)."""
+        return dict(self.ensemble).get(subtask, 1)
 
     def gripper_mode(self, subtask: str) -> str:
         """What `subtask`'s action nets predict for the gripper: "target" or "delta"."""

@@ -15,7 +15,7 @@ from services.ingest.catalog import Catalog, EpisodeRecord
 from tests.conftest import REPO, free_port, m2r_command
 from trainer.normalization import Normalization
 from trainer.policy import policy_config
-from trainer.policy_spec import policy_specs
+from trainer.policy_spec import fresh_networks, policy_specs
 from trainer.profiles import get_profile
 from trainer.registry import signing, store
 
@@ -44,10 +44,7 @@ def make_version(
     torch.manual_seed(0)
     profile = profile or get_profile("smoke")
     specs = policy_specs(ablation, tuple(subtasks))
-    networks = {}
-    for spec in specs:
-        for role, net in spec.build(profile).items():
-            networks[spec.network_name(role)] = net
+    networks = fresh_networks(specs, profile)
     return store.write_version(
         store.models_root(home),
         POLICY,

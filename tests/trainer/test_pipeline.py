@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -71,3 +72,35 @@ def test_train_publish_load_act(home: Path, tmp_path: Path) -> None:
         store.load_version(child_path, signing.trusted_keys(home / "keys")).provenance.parent_version
         == "v0001"
     )
+
+
+def test_an_ensemble_trains_each_member_from_its_own_seed_and_acts_on_their_mean(
+    home: Path, tmp_path: Path
+) -> None:
+    profile = dataclasses.replace(SMOKE, ensemble=(("GraspCap", 3),))
+    subtasks = {s: d for s, d in data(0).items() if s == "GraspCap"}
+    trained = train_policy(subtasks, profile, epochs=1, progress=False)
+    roles = ("gaze", "classifier", "global", "local")
+    names = {f"GraspCap.{r}{m}" for r in roles for m in ("", ".1", ".2")}
+    assert set(trained.networks) == names
+    # member 0 is what a plain run trains; the others start from other seeds
+    plain = train_policy(subtasks, SMOKE, epochs=1, progress=False)
+    member0, member1 = trained.networks["GraspCap.local"], trained.networks["GraspCap.local.1"]
+    for a, b in zip(member0.parameters(), plain.networks["GraspCap.local"].parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert any(not torch.equal(a, c) for a, c in zip(member0.parameters(), member1.parameters(), strict=True))
+    prov = store.Provenance(profile="smoke", calibration_version="calib-1")
+    path = publish_policy(trained, home, POLICY, normalization=normalization().to_dict(), provenance=prov)
+    policy = Policy(store.load_version(path, signing.trusted_keys(home / "keys")))
+    members = policy.members("GraspCap")
+    assert [m["local"] for m in members] == ["GraspCap.local", "GraspCap.local.1", "GraspCap.local.2"]
+    view, state7 = torch.rand(2, 3, 32, 32), np.array([0.4, 0.2, 0.2, 3.1, 0.0, 0.0, 0.05])
+    together = policy.act("GraspCap", view, state7)
+    alone = []
+    for m in members:  # each member on its own: a version whose GraspCap is that member only
+        policy.subtasks["GraspCap"] = {**policy.subtasks["GraspCap"], "members": [m]}
+        alone.append(policy.act("GraspCap", view, state7))
+    assert np.allclose(together.action7, np.mean([a.action7 for a in alone], axis=0), atol=1e-6)
+    assert len({a.action7.tobytes() for a in alone}) == 3  # three different members
+    assert np.allclose(together.gaze, np.mean([a.gaze for a in alone], axis=0), atol=1e-6)
+    assert np.isclose(together.p_local, np.mean([a.p_local for a in alone]))
