@@ -43,6 +43,9 @@ class DemoConfig:
     cap_clearance_m: tuple[float, float] = (0.003, 0.005)  # per finger, when descending on the cap
     cap_check_height_m: float = 0.022  # GraspCap: the descent stops this far above the grasp to look again
     cap_drift_m: float = 0.005  # std of the sideways drift of the descent before that look (0: none)
+    # GraspCap: the fingers stay as open as for the approach down to the grasp, so they close only there
+    # (False: they pre-close to the descent's width 3 cm above the cap, a closing a policy learns to copy)
+    cap_open_until_grasp: bool = False
     bottle_approach_deg: float = 35.0  # right hand's approach azimuth (world), ± jitter below
     bottle_approach_jitter_deg: float = 8.0
     bottle_squeeze_n: float = 20.0
@@ -254,7 +257,8 @@ class Demonstrator:
         start = self.cmd.world_from_tip[arm][:3, 3]
         yield from self._grip(arm, 2 * (spec.cap_radius_m + clearance) + 0.01, self._seconds(0.2))
         yield from self._move(arm, aimed, self._seconds(1.4), self._bulge(aimed[:3, 3] - start, -axis))
-        yield from self._grip(arm, 2 * (spec.cap_radius_m + clearance), self._seconds(0.2))
+        if not cfg.cap_open_until_grasp:  # pre-close to the descent's width, 3 cm above the cap
+            yield from self._grip(arm, 2 * (spec.cap_radius_m + clearance), self._seconds(0.2))
         yield from self._wait(self._seconds(0.2))
         near[:3, 3] = self._cap_target() + 0.03 * axis  # look again, then correct
         grasp[:3, 3] = near[:3, 3] - 0.03 * axis + axis * along

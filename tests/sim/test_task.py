@@ -150,3 +150,39 @@ def test_the_cap_descent_drifts_beside_the_cap_and_is_lined_up_before_the_grasp(
 
 
 SEED_DRIFT = 4
+
+
+def _cap_closings_mm(config: DemoConfig, seed: int) -> tuple[list[float], dict]:
+    """Heights (mm above the cap's centre, along its axis) of the left tip at each encoder tick of GraspCap
+    below 45 mm where the left gripper's command closed by more than 0.2 mm (higher up, on the way over
+    the cap, it closes from its home opening to the approach's), and the episode's outcome."""
+    from services.sim.samples import JointSample, PedalEvent, TruthSample
+
+    heights, height, last, in_grasp_cap, outcome = [], None, None, False, None
+    with SimRig(RigConfig(render=False, demo=config)) as rig:
+        w = rig.world
+        for sample in rig.episode(seed):
+            if isinstance(sample, PedalEvent) and sample.subtask == "GraspCap":
+                in_grasp_cap = sample.kind == "start"
+            elif isinstance(sample, TruthSample):
+                d = sample.world_from_tip_mocap["left"][:3, 3] - w.world_cap_centre_m()
+                height = 1e3 * float(d @ w.world_from_bottle()[:3, 2])
+            elif isinstance(sample, JointSample) and sample.arm == "left":
+                closing = last is not None and sample.gripper_m < last - 0.0002
+                if in_grasp_cap and closing and height < 45.0:
+                    heights.append(height)
+                last = sample.gripper_m
+            elif isinstance(sample, EpisodeEnd):
+                outcome = sample.outcome
+    return heights, outcome
+
+
+def test_with_the_fingers_open_until_the_grasp_the_cap_descent_closes_them_only_at_the_cap() -> None:
+    """The pre-close 3 cm above the cap is a closing far from it in the recordings; without it every closing
+    of GraspCap happens with the fingertips at the cap, and the demonstrator still grasps it."""
+    open_, outcome = _cap_closings_mm(DemoConfig(cap_open_until_grasp=True), SEED_DRIFT)
+    assert outcome.cumulative()["GraspCap"], outcome.reason
+    assert open_ and max(open_) < 8.0
+    pre_closed, outcome = _cap_closings_mm(DemoConfig(cap_open_until_grasp=False), SEED_DRIFT)
+    assert outcome.cumulative()["GraspCap"], outcome.reason
+    assert max(pre_closed) > 20.0
