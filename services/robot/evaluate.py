@@ -48,6 +48,8 @@ log = logging.getLogger("m2r.robot.eval")
 
 EVAL_SEED_BASE = 1 << 40
 Z95 = 1.959963984540054
+# MuJoCo's warnings after which it resets the simulation to its initial state (mj_checkPos/Vel/Acc)
+UNSTABLE_WARNINGS = frozenset({"mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC"})
 # The paper's Table III (DA-force, 18 trials each): cumulative success per subtask.
 PAPER_CUMULATIVE = {
     "A": (1.0, 0.944, 0.833),
@@ -174,6 +176,7 @@ class TrialResult:
     interventions: dict[str, int]
     repeat: int = 0  # TrialStart.repeat
     handed_over: bool = True  # every subtask before the hand-over succeeded (always, without one)
+    physics_warnings: dict[str, int] = field(default_factory=dict)  # MuJoCo's, non-zero counters only
 
 
 @dataclass
@@ -250,7 +253,11 @@ def run_trial(
     for s in timed_out:
         if not o.success[s]:
             reasons[s] = f"{reasons[s]} (time budget)"
+    warnings = {k: v for k, v in robot.world.warning_counts().items() if v}
     first_fail = next((s for s in subtasks if not o.success[s]), None)
+    unstable = sorted(set(warnings) & UNSTABLE_WARNINGS)
+    if first_fail and unstable:  # MuJoCo reset the state mid-trial: what the detector saw after is moot
+        reasons[first_fail] = f"the physics went unstable ({', '.join(unstable)}: MuJoCo reset the state)"
     failure = f"{first_fail}: {reasons[first_fail]}" if first_fail else ""
     if trial_writer is not None:
         trial_writer.finish(all(cumulative.values()))
@@ -272,6 +279,7 @@ def run_trial(
         interventions={k: v - before.get(k, 0) for k, v in after.items() if v - before.get(k, 0)},
         repeat=start.repeat,
         handed_over=handed_over,
+        physics_warnings=warnings,
     ), result
 
 

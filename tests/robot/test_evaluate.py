@@ -254,3 +254,26 @@ def test_m2r_eval_refuses_a_hand_over_after_the_last_scored_subtask(home: Path, 
     done = run_eval(home, tmp_path / "out", "--from", "Rotate", "--until", "GraspCap")
     assert done.returncode == 2 and "hand-over subtask Rotate comes after GraspCap" in done.stderr
     assert not (tmp_path / "out" / "eval.json").exists()
+
+
+def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch) -> None:
+    """MuJoCo resets a simulation whose state went bad (mjWARN_BADQVEL/QACC); the detectors then judge the
+    reset scene. The trial names the instability as its failure and keeps MuJoCo's warning counts."""
+    from services.robot.twin import TwinRobot
+
+    begin = TwinRobot._begin_episode
+
+    def poisoned(self, seed):  # the bottle flung faster than MuJoCo accepts, as a diverging contact does
+        begin(self, seed)
+        self.world.data.qvel[self.world.model.jnt_dofadr[self.world.model.joint("bottle").id]] = 1e11
+
+    starts = E.trial_starts(None, Path("/nonexistent"), "A", 2, 0)
+    config = E.EvalConfig(until="GraspBottle")
+    healthy = E.evaluate(loaded_smoke, config, starts[:1])
+    assert healthy.trials[0].physics_warnings == {}
+    monkeypatch.setattr(TwinRobot, "_begin_episode", poisoned)
+    ev = E.evaluate(loaded_smoke, config, starts[1:])
+    trial = ev.trials[0]
+    assert trial.physics_warnings.get("mjWARN_BADQVEL", 0) >= 1
+    assert trial.failure == "GraspBottle: the physics went unstable (mjWARN_BADQVEL: MuJoCo reset the state)"
+    assert "the physics went unstable" in ev.to_markdown()
