@@ -48,8 +48,6 @@ log = logging.getLogger("m2r.robot.eval")
 
 EVAL_SEED_BASE = 1 << 40
 Z95 = 1.959963984540054
-# MuJoCo's warnings after which it resets the simulation to its initial state (mj_checkPos/Vel/Acc)
-UNSTABLE_WARNINGS = frozenset({"mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC"})
 # The paper's Table III (DA-force, 18 trials each): cumulative success per subtask.
 PAPER_CUMULATIVE = {
     "A": (1.0, 0.944, 0.833),
@@ -255,9 +253,9 @@ def run_trial(
             reasons[s] = f"{reasons[s]} (time budget)"
     warnings = {k: v for k, v in robot.world.warning_counts().items() if v}
     first_fail = next((s for s in subtasks if not o.success[s]), None)
-    unstable = sorted(set(warnings) & UNSTABLE_WARNINGS)
+    unstable = robot.world.instability()
     if first_fail and unstable:  # MuJoCo reset the state mid-trial: what the detector saw after is moot
-        reasons[first_fail] = f"the physics went unstable ({', '.join(unstable)}: MuJoCo reset the state)"
+        reasons[first_fail] = unstable
     failure = f"{first_fail}: {reasons[first_fail]}" if first_fail else ""
     if trial_writer is not None:
         trial_writer.finish(all(cumulative.values()))

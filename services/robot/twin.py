@@ -160,6 +160,9 @@ class TwinRobot(Robot):
             shape = self.observation_spec.image_shape
             left, right = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
         q = {arm: w.joint_angles_rad(arm) for arm in ARMS}
+        # the twin's protective stop: the state diverged and MuJoCo put the whole scene back to its start,
+        # so nothing it shows now follows from the commands sent
+        fault = w.instability()
         return Observation(
             stamp_ns=w.time_ns,
             views={"left": left, "right": right},
@@ -169,6 +172,8 @@ class TwinRobot(Robot):
             gripper_gap_m={arm: w.gripper_gap_m(arm) for arm in ARMS},
             wrench=self._wrench.window(),
             wrench_stamp_ns=self._wrench.stamp_ns,
+            protective_stop=bool(fault),
+            fault=fault,
         )
 
     # -- commanding ------------------------------------------------------------------------------------

@@ -59,6 +59,8 @@ def _arm_ids(model: mujoco.MjModel, arm: str) -> ArmIds:
     )
 
 
+# MuJoCo's warnings after which it resets the simulation to its initial state (mj_checkPos/Vel/Acc)
+UNSTABLE_WARNINGS = frozenset({"mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC"})
 _S = mujoco.mjtState
 _ROLLOUT_STATE = int(_S.mjSTATE_FULLPHYSICS)  # what mujoco.rollout starts from
 _SAVE_SPEC = int(_S.mjSTATE_INTEGRATION)  # everything mj_step depends on (a bit-exact restart)
@@ -364,6 +366,11 @@ class SimWorld:
                     break
             touching.append(hit)
         return touching[0], touching[1]
+
+    def instability(self) -> str:
+        """Why MuJoCo reset the simulation to its initial state since the last reset ("": it did not)."""
+        bad = sorted(k for k, v in self.warning_counts().items() if v and k in UNSTABLE_WARNINGS)
+        return f"the physics went unstable ({', '.join(bad)}: MuJoCo reset the state)" if bad else ""
 
     def warning_counts(self) -> dict[str, int]:
         """MuJoCo's warning counters by name (all zero in a healthy run)."""

@@ -257,8 +257,9 @@ def test_m2r_eval_refuses_a_hand_over_after_the_last_scored_subtask(home: Path, 
 
 
 def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch) -> None:
-    """MuJoCo resets a simulation whose state went bad (mjWARN_BADQVEL/QACC); the detectors then judge the
-    reset scene. The trial names the instability as its failure and keeps MuJoCo's warning counts."""
+    """MuJoCo resets a simulation whose state went bad (mjWARN_BADQVEL/QACC); the detectors would then judge
+    the reset scene. The twin reports it as a protective stop, which ends the episode; the trial names the
+    instability as its failure and keeps MuJoCo's warning counts; the next episode starts clean."""
     from services.robot.twin import TwinRobot
 
     begin = TwinRobot._begin_episode
@@ -276,4 +277,8 @@ def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch) -> Non
     trial = ev.trials[0]
     assert trial.physics_warnings.get("mjWARN_BADQVEL", 0) >= 1
     assert trial.failure == "GraspBottle: the physics went unstable (mjWARN_BADQVEL: MuJoCo reset the state)"
+    assert trial.outcome == "protective_stop" and trial.steps <= 2
     assert "the physics went unstable" in ev.to_markdown()
+    monkeypatch.undo()
+    again = E.evaluate(loaded_smoke, config, starts[1:])
+    assert again.trials[0].physics_warnings == {} and again.trials[0].outcome != "protective_stop"
