@@ -8,8 +8,11 @@ local rank), gloo on CPU.
 from __future__ import annotations
 
 import datetime
+import logging
 import os
+import sys
 from dataclasses import dataclass
+from typing import NoReturn
 
 import torch
 import torch.distributed as dist
@@ -50,6 +53,19 @@ def init(timeout_s: float = 300.0) -> DistEnv:
 def shutdown() -> None:
     if dist.is_initialized():
         dist.destroy_process_group()
+
+
+def exit_process(code: int) -> NoReturn:
+    """End a command-line entry point. A torchrun worker (WORLD_SIZE > 1) flushes its output and leaves
+    without the interpreter's teardown: after its work was done and its process group destroyed, one rank
+    in a few runs under load still aborted in gloo's C++ teardown ("terminate called without an active
+    exception", exit -6), which torchrun reports as the whole job failing."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        sys.exit(code)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import torch
@@ -175,4 +174,6 @@ def _max_minus_min(x: torch.Tensor) -> float:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from trainer.dist import exit_process
+
+    exit_process(main())
