@@ -368,7 +368,10 @@ class SimWorld:
         return touching[0], touching[1]
 
     def instability(self) -> str:
-        """Why MuJoCo reset the simulation to its initial state since the last reset ("": it did not)."""
+        """Why MuJoCo reset the simulation to its initial state since the last reset ("": it did not).
+        Cheap while no warning was raised (the twin asks at every observation)."""
+        if not self._warned():
+            return ""
         bad = sorted(k for k, v in self.warning_counts().items() if v and k in UNSTABLE_WARNINGS)
         return f"the physics went unstable ({', '.join(bad)}: MuJoCo reset the state)" if bad else ""
 

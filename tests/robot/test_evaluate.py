@@ -256,7 +256,7 @@ def test_m2r_eval_refuses_a_hand_over_after_the_last_scored_subtask(home: Path, 
     assert not (tmp_path / "out" / "eval.json").exists()
 
 
-def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch) -> None:
+def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch, tmp_path: Path) -> None:
     """MuJoCo resets a simulation whose state went bad (mjWARN_BADQVEL/QACC); the detectors would then judge
     the reset scene. The twin reports it as a protective stop, which ends the episode; the trial names the
     instability as its failure and keeps MuJoCo's warning counts; the next episode starts clean."""
@@ -272,6 +272,7 @@ def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch) -> Non
     config = E.EvalConfig(until="GraspBottle")
     healthy = E.evaluate(loaded_smoke, config, starts[:1])
     assert healthy.trials[0].physics_warnings == {}
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs the warning to MUJOCO_LOG.TXT in the working directory
     monkeypatch.setattr(TwinRobot, "_begin_episode", poisoned)
     ev = E.evaluate(loaded_smoke, config, starts[1:])
     trial = ev.trials[0]
@@ -280,5 +281,6 @@ def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch) -> Non
     assert trial.outcome == "protective_stop" and trial.steps <= 2
     assert "the physics went unstable" in ev.to_markdown()
     monkeypatch.undo()
+    assert (tmp_path / "MUJOCO_LOG.TXT").exists() and not (REPO / "MUJOCO_LOG.TXT").exists()
     again = E.evaluate(loaded_smoke, config, starts[1:])
     assert again.trials[0].physics_warnings == {} and again.trials[0].outcome != "protective_stop"
