@@ -173,7 +173,7 @@ def main() -> None:
     )
     report.add(Row("payload rate through the writer", payload / mcap_s / 1e6, "MB/s of received bytes"))
     report.add(
-        Row("shard bytes per payload byte", shard_bytes / payload, "(foxglove eye images copy the JPEGs)")
+        Row("shard bytes per payload byte", shard_bytes / payload, "(each JPEG once, in its eye's channel)")
     )
     report.tables.append(
         Table(

@@ -2,9 +2,16 @@
 
 Layout of a shard (channel ids are fixed, so a torn file's chunks can be read without its channels):
 
-    1 /joints  2 /wrench  3 /gaze  4 /stereo  5 /events     m2r.v1 messages, the payload bytes as received
-    6 /stereo/left  7 /stereo/right                          foxglove.CompressedImage, the same JPEG bytes
-    metadata "m2r.episode"                                   counters and labels, written at commit
+    1 /joints  2 /wrench  3 /gaze  5 /events    m2r.v1 messages, the payload bytes as received
+    4 /stereo                                   m2r.v1.StereoFrame without its eyes' JPEG bytes
+    6 /stereo/left  7 /stereo/right             foxglove.CompressedImage, each eye's JPEG as received
+    metadata "m2r.episode"                      counters and labels, written at commit
+
+Each JPEG is stored once, where Foxglove shows it: a stereo frame is split at write
+(`stereo_without_jpegs`) and joined back at read (`stereo_with_jpegs`, by the records' sequence), so a
+reader gets the frame as received. Storing the JPEGs in /stereo too, as shards written before did (the
+join leaves such frames as they are), made a shard 1.6× its payload, and the second copy's CRC, hash and
+write cost the ingest a sixth of its goodput in the transport benchmark (bench/transport.py).
 
 Every message's log_time and publish_time is its capture_wall_ns and its MCAP sequence is its seq
 (mod 2^32), so a shard plays back in capture order whatever order messages arrived in.
@@ -20,7 +27,8 @@ file and which `m2r shards verify` checks against the catalog.
 
 Compression: zstd (level 1) for data chunks, none for JPEG chunks. Messages are batched by kind, image
 messages (/stereo and the two foxglove channels) apart from the rest, and a batch becomes one chunk when
-its records reach `chunk_bytes`, so every chunk holds one kind.
+its records reach `chunk_bytes` (a stereo frame's three records always in one chunk), so every chunk holds
+one kind.
 
 Why not mcap's `Writer`: it frames every Message record in Python (a dataclass, a BytesIO record builder,
 per-message statistics), measured as the shard writer's bound (61 % of its time before this layout), it
@@ -65,6 +73,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from foxglove.CompressedImage_pb2 import CompressedImage
+from m2r.v1.stereo_pb2 import StereoFrame
 from services.common import wire
 from services.common.keys import STREAMS
 
@@ -109,6 +118,28 @@ def foxglove_image_parts(jpeg: bytes, frame_id: str, stamp_ns: int) -> tuple[byt
     name = frame_id.encode()
     tail = b"\x1a\x04jpeg" + (b"\x22" + _varint(len(name)) + name if name else b"")
     return head, jpeg, tail
+
+
+def stereo_without_jpegs(frame: StereoFrame) -> bytes:
+    """What /stereo stores of a stereo frame: the frame serialized with its eyes' JPEG bytes left out."""
+    rest = StereoFrame()
+    rest.CopyFrom(frame)  # the caller's frame is left whole
+    for eye in EYE_TOPICS:
+        getattr(rest, eye).ClearField("jpeg")
+    return rest.SerializeToString()
+
+
+def stereo_with_jpegs(frame: StereoFrame, jpegs: dict[str, bytes], stored: bytes) -> bytes:
+    """A stereo frame as received: `frame` (decoded from the `stored` /stereo bytes) with each eye's JPEG
+    from its foxglove image (`jpegs`, eye → JPEG bytes, where the shard has that eye's image). An eye that
+    still carries its JPEG (shards written before the split) keeps it; nothing to put back → `stored`."""
+    joined = False
+    for eye, jpeg in jpegs.items():
+        camera = getattr(frame, eye)
+        if jpeg and not camera.jpeg:
+            camera.jpeg = jpeg
+            joined = True
+    return frame.SerializeToString() if joined else stored
 
 
 def message_index(channel_id: int, entries: list[int]) -> bytes:

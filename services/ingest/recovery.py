@@ -82,7 +82,9 @@ def recover_partial(
     try:
         for stream, record in salvage.messages:
             try:
-                accepted = validate_stored(partial.station, stream, partial.episode_uid, record.data)
+                accepted = validate_stored(
+                    partial.station, stream, partial.episode_uid, salvage.payload(stream, record)
+                )
             except WireError as e:
                 report.invalid += 1
                 log.error("recovery of %s: dropping a stored %s message: %s", partial.path, stream, e)

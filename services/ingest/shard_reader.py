@@ -1,5 +1,8 @@
 """Reading shards back: the messages of each stream, the Foxglove images, the metadata record.
 
+Stereo frames come back as received: /stereo stores them without their JPEGs, which are joined back from
+the eyes' Foxglove images by sequence (mcap_records.stereo_with_jpegs).
+
 `salvage_chunks` reads a file that may be torn (a killed writer) or damaged, chunk by chunk, keeping
 every chunk that is complete and passes its CRC; recovery and `m2r shards verify` both use it.
 """
@@ -7,7 +10,6 @@ every chunk that is complete and passes its CRC; recovery and `m2r shards verify
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,8 +19,15 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, DataEnd, Footer, Message, Metadata
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
+from foxglove.CompressedImage_pb2 import CompressedImage
 from services.common import wire
-from services.ingest.mcap_records import CHANNEL_IDS, EYE_TOPICS, METADATA_NAME, STREAM_OF_CHANNEL
+from services.ingest.mcap_records import (
+    CHANNEL_IDS,
+    EYE_TOPICS,
+    METADATA_NAME,
+    STREAM_OF_CHANNEL,
+    stereo_with_jpegs,
+)
 
 # What a torn or damaged file can raise while its records are parsed. A damaged length field makes mcap
 # try to read or allocate that many bytes: MemoryError and OverflowError here mean a corrupt length
@@ -46,24 +55,58 @@ class ShardContents:
 def read_shard(path: Path) -> ShardContents:
     """Read a committed shard with mcap's indexed reader, validating chunk CRCs."""
     messages: dict[str, list[tuple[int, bytes]]] = {}
-    images = dict.fromkeys(EYE_TOPICS, 0)
+    eyes = _EyeImages()
+    stereo: list[tuple[int, Message, object]] = []  # (index in messages["stereo"], record, frame)
     eye_of_topic = {t: e for e, t in EYE_TOPICS.items()}
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         for _, channel, message in reader.iter_messages(log_time_order=False):
             stream = channel.metadata.get("stream")
             if stream in wire.STREAM_MESSAGES:
-                seq = wire.decode(wire.STREAM_MESSAGES[stream], message.data).header.seq
-                messages.setdefault(stream, []).append((seq, message.data))
+                decoded = wire.decode(wire.STREAM_MESSAGES[stream], message.data)
+                items = messages.setdefault(stream, [])
+                if stream == "stereo":
+                    stereo.append((len(items), message, decoded))
+                items.append((decoded.header.seq, message.data))
             elif channel.topic in eye_of_topic:
-                images[eye_of_topic[channel.topic]] += 1
+                eyes.add(eye_of_topic[channel.topic], message)
         metadata = {}
         for record in reader.iter_metadata():
             if record.name == METADATA_NAME:
                 metadata = dict(record.metadata)
+    for i, message, frame in stereo:
+        seq, _ = messages["stereo"][i]
+        messages["stereo"][i] = (seq, eyes.join(message, frame))
     for items in messages.values():
         items.sort(key=lambda item: item[0])
-    return ShardContents(metadata, messages, images)
+    return ShardContents(metadata, messages, eyes.counts())
+
+
+class _EyeImages:
+    """The eyes' foxglove images of a shard by MCAP sequence, to join back into its stereo frames."""
+
+    def __init__(self) -> None:
+        self._records: dict[str, dict[int, Message]] = {eye: {} for eye in EYE_TOPICS}
+
+    def add(self, eye: str, record: Message) -> None:
+        self._records[eye][record.sequence] = record
+
+    def counts(self) -> dict[str, int]:
+        return {eye: len(records) for eye, records in self._records.items()}
+
+    def join(self, stereo: Message, frame=None) -> bytes:
+        """The /stereo record's frame as received, its eyes' JPEGs put back (`frame`: the record decoded,
+        if the caller has it; it is changed). WireError for a record that does not decode."""
+        jpegs = {}
+        for eye, records in self._records.items():
+            image = records.get(stereo.sequence)
+            if image is not None:
+                jpegs[eye] = wire.decode(CompressedImage, image.data).data
+        if not jpegs:
+            return stereo.data
+        if frame is None:
+            frame = wire.decode(wire.STREAM_MESSAGES["stereo"], stereo.data)
+        return stereo_with_jpegs(frame, jpegs, stereo.data)
 
 
 @dataclass
@@ -71,13 +114,22 @@ class Salvage:
     """What a sequential, chunk-by-chunk read of a shard found."""
 
     messages: list[tuple[str, Message]] = field(default_factory=list)  # (stream, record), file order
-    images: dict[str, int] = field(default_factory=lambda: dict.fromkeys(EYE_TOPICS, 0))
+    eyes: _EyeImages = field(default_factory=_EyeImages)
     chunks_ok: int = 0
     chunks_bad: int = 0  # complete chunks whose CRC or compression is damaged
     metadata: dict[str, str] = field(default_factory=dict)
     finished: bool = False  # a footer was reached (the file was finished, not torn)
     error: str = ""  # why reading stopped early: the torn tail, or damage outside chunks
     data_crc_ok: bool | None = None  # the data section's CRC (finished files only)
+
+    @property
+    def images(self) -> dict[str, int]:
+        """Eye ("left", "right") → number of foxglove.CompressedImage messages kept."""
+        return self.eyes.counts()
+
+    def payload(self, stream: str, record: Message) -> bytes:
+        """A kept message's payload as received (a stereo frame with its eyes' JPEGs put back)."""
+        return self.eyes.join(record) if stream == "stereo" else record.data
 
 
 def salvage_chunks(path: Path) -> Salvage:
@@ -124,9 +176,4 @@ def _keep(out: Salvage, record: Message, eye_of_channel: dict[int, str]) -> None
     if stream is not None:
         out.messages.append((stream, record))
     elif record.channel_id in eye_of_channel:
-        out.images[eye_of_channel[record.channel_id]] += 1
-
-
-def iter_stream_payloads(salvage: Salvage) -> Iterator[tuple[str, bytes]]:
-    for stream, record in salvage.messages:
-        yield stream, record.data
+        out.eyes.add(eye_of_channel[record.channel_id], record)

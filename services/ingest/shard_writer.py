@@ -46,6 +46,7 @@ from services.ingest.mcap_records import (
     closing_records,
     foxglove_image_parts,
     opening_records,
+    stereo_without_jpegs,
 )
 
 log = logging.getLogger("m2r.ingest")
@@ -189,18 +190,26 @@ class ShardWriter:
     # -- writing ------------------------------------------------------------------------------------
     def write(self, stream: str, payload: bytes, message: Message, seq: int, capture_wall_ns: int) -> None:
         """Append one message: `payload` exactly as received; `message` is its decoded form (used for
-        stereo frames only, whose JPEGs also go to the Foxglove image channels)."""
+        stereo frames only: each eye's JPEG goes to its Foxglove image channel, the rest of the frame to
+        /stereo, see mcap_records)."""
         sequence = seq & 0xFFFFFFFF
         if stream != "stereo":
             self.add(STREAM_CHANNEL[stream], sequence, capture_wall_ns, payload)
             return
-        self._add(self._images, CHANNEL_IDS["/stereo"], sequence, capture_wall_ns, payload)
+        images = self._images
+        eyes = []
         for eye, topic in EYE_TOPICS.items():
             camera = getattr(message, eye)
             jpeg = camera.jpeg
             if jpeg:
                 image = foxglove_image_parts(jpeg, camera.frame_id, capture_wall_ns)
-                self._add(self._images, CHANNEL_IDS[topic], sequence, capture_wall_ns, *image)
+                eyes.append((CHANNEL_IDS[topic], image))
+        rest = stereo_without_jpegs(message) if eyes else payload
+        self._add(images, CHANNEL_IDS["/stereo"], sequence, capture_wall_ns, rest)
+        for channel, image in eyes:
+            self._add(images, channel, sequence, capture_wall_ns, *image)
+        if images.size >= self._chunk_bytes:  # after the whole frame: its records share one chunk
+            self._write_chunk(images)
 
     def add(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
         """Append a message of a data (non-image) channel: the hot path, one per received sample."""
@@ -222,7 +231,8 @@ class ShardWriter:
             self._write_chunk(batch)
 
     def _add(self, batch: Batch, channel: int, sequence: int, log_time: int, *data: bytes) -> None:
-        """Append a message whose data is the concatenation of `data` (kept as parts: no copy)."""
+        """Append a message whose data is the concatenation of `data` (kept as parts: no copy); the caller
+        closes the chunk."""
         n = sum(len(d) for d in data)
         head = MESSAGE_HEADER.pack(Opcode.MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
         batch.parts.append(head)
@@ -232,8 +242,6 @@ class ShardWriter:
         batch.count += 1
         batch.start = min(batch.start, log_time)
         batch.end = max(batch.end, log_time)
-        if batch.size >= self._chunk_bytes:
-            self._write_chunk(batch)
 
     def _write_chunk(self, batch: Batch) -> None:
         """Hand the batch to the I/O threads as the next chunk; start a new batch."""

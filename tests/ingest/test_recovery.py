@@ -68,6 +68,9 @@ def test_a_torn_partial_keeps_every_complete_chunk(tmp_path: Path) -> None:
     assert episode_state.recovered and episode_state.bottle == "A"  # the start event was in a complete chunk
     again = salvage_chunks(path)  # the rebuilt partial holds exactly what was kept
     assert {(s, m.sequence) for s, m in again.messages} == kept and again.chunks_bad == 0
+    episode.captured = len(episode.order)
+    sent = episode.payloads()  # what was received, stereo frames whole: their JPEGs were kept too
+    assert all(again.payload(s, m) == sent[s][m.sequence] for s, m in again.messages)
     assert not list(path.parent.glob("*.tmp"))
 
 

@@ -22,8 +22,15 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from foxglove.CompressedImage_pb2 import CompressedImage
+from m2r.v1.stereo_pb2 import StereoFrame
 from services.ingest import shard_writer
-from services.ingest.mcap_records import CHANNEL_IDS, IMAGE_CHANNELS, STREAM_OF_CHANNEL, foxglove_image_parts
+from services.ingest.mcap_records import (
+    CHANNEL_IDS,
+    IMAGE_CHANNELS,
+    STREAM_OF_CHANNEL,
+    foxglove_image_parts,
+    stereo_with_jpegs,
+)
 from services.ingest.shard_writer import ShardWriter
 from services.ingest.validate import validate_stored
 from tests.ingest.fake_master import FakeEpisode, build_episode
@@ -226,4 +233,50 @@ def test_writers_on_many_threads_each_get_their_chunks_in_order(tmp_path: Path) 
                 log_time_order=False) if c.metadata.get("stream")]  # fmt: skip
         # Chunk by chunk in file order, each kind's messages in the order they were written.
         for kind in (lambda s: s == "stereo", lambda s: s != "stereo"):
-            assert [p for s, p in got if kind(s)] == [p for s, _, p in episode.order if kind(s)]
+            stored = [without_jpegs(p) if s == "stereo" else p for s, _, p in episode.order if kind(s)]
+            assert [p for s, p in got if kind(s)] == stored
+
+
+def without_jpegs(payload: bytes) -> bytes:
+    """What /stereo holds of a received stereo frame, by protobuf alone: the frame less its JPEG bytes."""
+    frame = StereoFrame.FromString(payload)
+    frame.left.ClearField("jpeg")
+    frame.right.ClearField("jpeg")
+    return frame.SerializeToString()
+
+
+def test_each_jpeg_is_stored_once_where_foxglove_shows_it(tmp_path: Path) -> None:
+    episode = build_episode("st-1", COUNTS)
+    # chunk_bytes below one record's size: a chunk is closed at every chance the writer takes
+    shard = write(tmp_path / "e.mcap.partial", episode, chunk_bytes=64).finish({}, tmp_path / "e.mcap")
+    frames = [StereoFrame.FromString(p) for s, _, p in episode.order if s == "stereo"]
+    with open(shard.path, "rb") as f:
+        reader = SeekingReader(f)
+        by_topic: dict[str, list[Message]] = {}
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            by_topic.setdefault(channel.topic, []).append(message)
+    assert [m.data for m in by_topic["/stereo"]] == [without_jpegs(f.SerializeToString()) for f in frames]
+    for eye in ("left", "right"):
+        images = [CompressedImage.FromString(m.data) for m in by_topic[f"/stereo/{eye}"]]
+        assert [i.data for i in images] == [getattr(f, eye).jpeg for f in frames]
+        assert [m.sequence for m in by_topic[f"/stereo/{eye}"]] == [m.sequence for m in by_topic["/stereo"]]
+
+    chunks_of: dict[int, set[int]] = {}  # a frame's sequence → the chunks holding its records
+    with open(shard.path, "rb") as f:
+        records = StreamReader(f, emit_chunks=True).records
+        for i, chunk in enumerate(r for r in records if isinstance(r, Chunk)):
+            for m in breakup_chunk(chunk):
+                if isinstance(m, Message) and m.channel_id in IMAGE_CHANNELS:
+                    chunks_of.setdefault(m.sequence, set()).add(i)
+    assert len(chunks_of) == len(frames) and all(len(c) == 1 for c in chunks_of.values())  # a torn tail
+    # keeps or loses a frame whole
+
+
+def test_a_frame_stored_whole_by_an_earlier_writer_reads_back_as_stored() -> None:
+    episode = build_episode("st-1", {"stereo": 2})
+    stored = next(p for s, _, p in episode.order if s == "stereo")
+    images = {"left": b"\xff\xd8other", "right": b"\xff\xd8other"}
+    assert stereo_with_jpegs(StereoFrame.FromString(stored), images, stored) == stored
+    rest = without_jpegs(stored)
+    joined = stereo_with_jpegs(StereoFrame.FromString(rest), images, rest)
+    assert StereoFrame.FromString(joined).left.jpeg == images["left"]

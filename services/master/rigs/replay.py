@@ -6,21 +6,18 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from mcap.reader import make_reader
-
 from m2r.v1 import events_pb2
 from services.common import wire
 from services.common.errors import M2RError
+from services.ingest.shard_reader import read_shard
 from services.master.rig import EpisodeInfo, Sample
-
-TOPIC_STREAM = {f"/{s}": s for s in wire.STREAM_MESSAGES}
 
 
 class ReplayEpisode:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.task_success = False
-        self._messages = list(self._read())
+        self._messages = self._read()
         start = next(
             (m for s, m in self._messages if s == "events" and m.WhichOneof("kind") == "start"), None
         )
@@ -29,15 +26,19 @@ class ReplayEpisode:
         self.info = EpisodeInfo(task=start.start.task, bottle=start.start.bottle, seed=start.start.seed)
         self.start_mono_ns = start.header.capture_mono_ns
 
-    def _read(self) -> Iterator[tuple[str, object]]:
+    def _read(self) -> list[tuple[str, object]]:
+        """Every stream's messages as received (stereo frames whole), in capture order as MCAP plays them."""
         try:
-            with open(self.path, "rb") as f:
-                for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
-                    stream = TOPIC_STREAM.get(channel.topic)
-                    if stream is not None:
-                        yield stream, wire.decode(wire.STREAM_MESSAGES[stream], message.data)
+            contents = read_shard(self.path)
         except FileNotFoundError:
             raise M2RError(f"shard {self.path} does not exist") from None
+        messages = [
+            (stream, wire.decode(wire.STREAM_MESSAGES[stream], payload))
+            for stream, items in contents.messages.items()
+            for _, payload in items
+        ]
+        messages.sort(key=lambda item: item[1].header.capture_wall_ns)  # the shard's log_time
+        return messages
 
     def __iter__(self) -> Iterator[Sample]:
         # The agent writes its own start/end events; the recorded subtask boundaries are replayed.
