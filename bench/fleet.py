@@ -45,9 +45,16 @@ def _go(children: list[Child], lead_s: float = 0.3) -> int:
 
 
 def run_raw(
-    work: Path, template: Path, stations: int, episodes: int, procs: int = 1, tag: str = "raw"
+    work: Path,
+    template: Path,
+    stations: int,
+    episodes: int,
+    procs: int = 1,
+    tag: str = "raw",
+    nice: int | None = None,
 ) -> dict:
-    """Burst the stations' bytes to a bare subscriber; rate from the first put to the last receipt."""
+    """Burst the stations' bytes to a bare subscriber (at `nice`, if given); rate from the first put to
+    the last receipt."""
     logs = work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     n_msgs = len(Template.load(template).messages) * stations * episodes
@@ -71,6 +78,7 @@ def run_raw(
                     str(sub_out),
                     "--timeout",
                     "300",
+                    *(["--nice", str(nice)] if nice is not None else []),
                 ],
                 logs,
             )

@@ -231,6 +231,7 @@ def main() -> None:
         "events": dict(snap.events),
         "backpressure_waits": service.backpressure_waits,
         "queue_max_bytes": max(queue_max[0], service.batch_max_bytes),
+        "writer_nice": service.writer_nice,
         "batches": service.batches,
         "batch_max_samples": service.batch_max_samples,
         "batch_max_bytes": service.batch_max_bytes,

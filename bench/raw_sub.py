@@ -1,6 +1,6 @@
 """The transport baseline's receiving side: a bare zenoh-python subscriber that takes every payload's bytes.
 
-    python -m bench.raw_sub --endpoint EP --key 'm2r/bench/master/*/*' --expect N --out OUT.json
+    python -m bench.raw_sub --endpoint EP --key 'm2r/bench/master/*/*' --expect N --out OUT.json [--nice N]
 
 It does the least any application must do with a sample (own its bytes: `payload.to_bytes()`) and counts;
 prints "ready" once subscribed and "done" once N samples arrived (or after --timeout).
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -27,7 +28,10 @@ def main() -> None:
     p.add_argument("--expect", type=int, required=True)
     p.add_argument("--timeout", type=float, default=120.0)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--nice", type=int, help="run at this nice value (set before Zenoh starts its threads)")
     args = p.parse_args()
+    if args.nice is not None:  # Linux: the calling thread's; every thread started after inherits it
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
     state = {"n": 0, "bytes": 0, "first": 0, "last": 0}
     done = threading.Event()
 

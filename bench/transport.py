@@ -18,6 +18,7 @@ from bench.common import Report, Row, Table, bench_args, finish, paired_row, per
 from bench.fleet import run_ingest, run_raw
 from bench.ingest_proc import WRITER
 from bench.template import Template, ensure
+from services.ingest.settings import IngestSettings
 
 
 def main() -> None:
@@ -33,10 +34,16 @@ def main() -> None:
     tpl = Template.load(tpl_path)
     stations = 4
     reps = 2 if args.quick else 4
-    raw_eps, m2r_eps = (4, 2) if args.quick else (8, 4)
-    raws, m2rs = [], []
+    raw_eps = m2r_eps = 4 if args.quick else 8  # the same messages to both receivers
+    # The ingest raises its writer thread's priority (writer_nice); the bare subscriber runs at the default
+    # and at that priority too, and each pair's baseline is the faster of the two, so no ratio comes from
+    # the priority alone.
+    nice = IngestSettings().writer_nice
+    raws, m2rs, raws_at = [], [], {0: [], nice: []}
     for rep in range(reps):  # alternated, so both see the same neighbours' load
-        raws.append(run_raw(args.work, tpl_path, stations, raw_eps, tag=f"raw{rep}"))
+        for n in raws_at:
+            raws_at[n].append(run_raw(args.work, tpl_path, stations, raw_eps, tag=f"raw{rep}n{n}", nice=n))
+        raws.append(max((at[rep] for at in raws_at.values()), key=lambda r: r["bytes_per_s"]))
         m2rs.append(run_ingest(args.work, tpl_path, stations, m2r_eps, mode="burst", tag=f"m2r{rep}"))
     prof = run_ingest(args.work, tpl_path, stations, 1, mode="burst", profile=True, tag="profile")
 
@@ -51,7 +58,7 @@ def main() -> None:
             [m["bytes_per_s"] / 1e6 for m in m2rs],
             [r["bytes_per_s"] / 1e6 for r in raws],
             "MB/s",
-            "raw zenoh",
+            "raw zenoh, the faster priority",
             0.70,
         )
     )
@@ -61,7 +68,7 @@ def main() -> None:
             [m["msgs_per_s"] / 1e3 for m in m2rs],
             [r["msgs_per_s"] / 1e3 for r in raws],
             "k msg/s",
-            "raw zenoh",
+            "raw zenoh, the faster priority",
             0.50,
         )
     )
@@ -80,24 +87,26 @@ def main() -> None:
             met=lost + dups + missing == 0,
         )
     )
-    raw_lost = sum(r["expected"] - r["messages"] for r in raws)
+    raw_lost = sum(r["expected"] - r["messages"] for at in raws_at.values() for r in at)
     report.add(Row("baseline messages not received", raw_lost, "", target="0", met=raw_lost == 0))
 
     cols = ["run", "MB/s", "k msg/s", "s", "messages", "CPU % sub/ingest", "CPU % router", "CPU % stations"]
     rows = []
-    for i, (r, m) in enumerate(zip(raws, m2rs, strict=True)):
-        rows.append(
-            [
-                f"raw zenoh #{i + 1}",
-                r["bytes_per_s"] / 1e6,
-                r["msgs_per_s"] / 1e3,
-                r["seconds"],
-                r["messages"],
-                r["cpu"]["sub"],
-                r["cpu"]["router"],
-                r["cpu"]["stations"],
-            ]
-        )
+    for i, m in enumerate(m2rs):
+        for n, at in raws_at.items():
+            r = at[i]
+            rows.append(
+                [
+                    f"raw zenoh #{i + 1}, nice {n}" + (" (the pair's baseline)" if r is raws[i] else ""),
+                    r["bytes_per_s"] / 1e6,
+                    r["msgs_per_s"] / 1e3,
+                    r["seconds"],
+                    r["messages"],
+                    r["cpu"]["sub"],
+                    r["cpu"]["router"],
+                    r["cpu"]["stations"],
+                ]
+            )
         rows.append(
             [
                 f"m2r ingest #{i + 1}",
@@ -168,6 +177,14 @@ def main() -> None:
         f"would pass ~{ceiling / 1e3:.0f} k msg/s. For every second of CPU it had, the writer thread spent "
         f"{delays.get(WRITER, 0.0) / max(writer_cpu, 1e-9):.2f} s ready to run but waiting for a core "
         "(schedstat): what it lacks is CPU, which the stations, the router and the neighbours share."
+    )
+    med_at = {n: statistics.median(r["bytes_per_s"] for r in at) / 1e6 for n, at in raws_at.items()}
+    report.note(
+        f"Priorities: the ingest's writer thread ran at nice {ing.get('writer_nice')} (the default of "
+        "`[ingest] writer_nice`; below 0 it needs root, CAP_SYS_NICE or the unit's LimitNICE), the stations, "
+        "the router and the ingest's other threads at nice 0; the bare subscriber at nice "
+        + " and at nice ".join(f"{n} ({v:.1f} MB/s, median)" for n, v in med_at.items())
+        + ", and each pair's baseline is the faster of the two."
     )
     mc, rc = m2rs[len(m2rs) // 2]["cpu"], raws[len(raws) // 2]["cpu"]
     report.note(

@@ -26,6 +26,7 @@ writer thread has closed it. Use `IngestService` in-process (tests, `m2r up`) or
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 import threading
@@ -46,6 +47,7 @@ from services.ingest.inbox import Inbox
 from services.ingest.ingestor import Ingestor
 from services.ingest.items import Alive, QueryDone, Reply
 from services.ingest.settings import IngestSettings
+from services.ingest.shard_writer import start_io_threads
 
 log = logging.getLogger("m2r.ingest")
 
@@ -138,6 +140,7 @@ class IngestService:
         self.batches = 0  # drains that brought samples
         self.batch_max_samples = 0  # the largest of them, samples and bytes
         self.batch_max_bytes = 0
+        self.writer_nice: int | None = None  # the writer thread's nice, once it runs
         self._status_encoding = _PROTOBUF.with_schema(wire.schema_name(ingest_pb2.IngestStatus))
 
     # -- life cycle ---------------------------------------------------------------------------------
@@ -227,6 +230,10 @@ class IngestService:
             ingestor.shutdown()
             self._started.set()
             return
+        # Only this thread is raised: the commit and shard I/O threads, started before, keep the process's
+        # priority (a thread inherits its creator's nice).
+        start_io_threads()
+        self.writer_nice = set_thread_nice(self.settings.writer_nice)
         self._started.set()
         next_tick = next_status = last_sample_s = 0.0
         try:
@@ -305,6 +312,35 @@ class IngestService:
     def backpressure_waits(self) -> int:
         """How many times a Zenoh callback had to wait for room in the inbox."""
         return self._inbox.waits
+
+
+def set_thread_nice(nice: int) -> int:
+    """Give the calling thread `nice` (Linux: a thread's own nice value) where permitted; its nice after.
+
+    Measured in bench/transport.py (docs/benchmarks.md §1): on the 2-core bench machine, where stations
+    and router share the ingest's cores, the writer thread at nice -10 commits more under a burst than at
+    their priority; the bare subscriber, the baseline, is slower at -10 than at 0.
+    """
+    tid = threading.get_native_id()
+    try:
+        current = os.getpriority(os.PRIO_PROCESS, tid)
+    except OSError:  # no per-thread priorities here
+        return 0
+    if nice == current:
+        return current
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except OSError as e:
+        log.warning(
+            "the writer thread stays at nice %d: setting [ingest] writer_nice = %d needs CAP_SYS_NICE or a "
+            "RLIMIT_NICE that allows it (LimitNICE=%d in the systemd unit): %s",
+            current,
+            nice,
+            nice,
+            e.strerror or e,
+        )
+        return current
+    return nice
 
 
 def serve(

@@ -125,6 +125,12 @@ def _reset_io_after_fork() -> None:
 os.register_at_fork(after_in_child=_reset_io_after_fork)
 
 
+def start_io_threads() -> None:
+    """Start the chunk I/O threads now, from the calling thread, whose priority they take (else the first
+    chunk starts them)."""
+    _io_pool()
+
+
 def io_thread_native_ids() -> list[int]:
     """Native ids of the chunk I/O threads (started if they were not): for per-thread CPU accounting."""
     return list(_io_pool().native_ids)

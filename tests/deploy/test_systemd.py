@@ -26,7 +26,8 @@ KNOWN_KEYS = {
     "Unit": names("Description Documentation Wants After Requires Before PartOf"),
     "Service": names(
         """Type User Group Environment StateDirectory StateDirectoryMode WorkingDirectory ExecStart Restart
-        RestartSec TimeoutStopSec TimeoutStartSec LimitNOFILE NoNewPrivileges ProtectSystem ProtectHome
+        RestartSec TimeoutStopSec TimeoutStartSec LimitNOFILE LimitNICE NoNewPrivileges ProtectSystem
+        ProtectHome
         PrivateTmp PrivateDevices ProtectKernelTunables ProtectKernelModules ProtectKernelLogs
         ProtectControlGroups ProtectClock ProtectHostname RestrictNamespaces RestrictSUIDSGID
         RestrictRealtime LockPersonality CapabilityBoundingSet SystemCallArchitectures SystemCallFilter
