@@ -54,6 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "`m2r train --subtask GraspBottle`); default: the whole task",
     )
     parser.add_argument(
+        "--gaze",
+        choices=("policy", "oracle"),
+        default="policy",
+        help="oracle: cut the foveae where the demonstrator looks (the bottle's grasp point, then the "
+        "cap) instead of where the gaze MDN predicts, to tell the gaze's errors from the action nets' "
+        "(diagnosis, twin only)",
+    )
+    parser.add_argument(
         "--from",
         dest="handoff",
         choices=SUBTASK_NAMES,
@@ -134,6 +142,7 @@ def _run(args: argparse.Namespace) -> int:
         record_dir=args.record,
         until=args.until,
         handoff=args.handoff,
+        gaze=args.gaze,
     )
     starts = E.trial_starts(mv, home, args.bottle, args.trials, args.seed)
     with tqdm(total=len(starts), desc=f"eval {version} bottle {args.bottle}", file=sys.stderr) as bar:

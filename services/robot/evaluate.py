@@ -133,6 +133,9 @@ def trial_starts(model_version, home: Path, bottle: str, trials: int, seed: int)
 # -- running trials -----------------------------------------------------------------------------------
 
 
+GAZES = ("policy", "oracle")
+
+
 @dataclass
 class EvalConfig:
     bottle: str = "A"
@@ -143,12 +146,15 @@ class EvalConfig:
     record_dir: Path | None = None
     until: str = SUBTASKS[-1]  # trials end when this subtask ends; later ones are not scored
     handoff: str = SUBTASKS[0]  # the learned policy acts from this subtask on; the demonstration before
+    gaze: str = "policy"  # "oracle": foveae where the demonstrator looks (services.robot.oracle_gaze)
 
     def __post_init__(self) -> None:
         from services.common.errors import ConfigError
 
         if SUBTASKS.index(self.handoff) > SUBTASKS.index(self.until):
             raise ConfigError(f"the hand-over subtask {self.handoff} comes after {self.until}")
+        if self.gaze not in GAZES:
+            raise ConfigError(f"gaze {self.gaze!r}: one of {', '.join(GAZES)}")
 
     @property
     def subtasks(self) -> tuple[str, ...]:
@@ -187,6 +193,7 @@ class Evaluation:
     ceiling: dict | None = None
     handoff: str = SUBTASKS[0]
     not_handed_over: int = 0  # trials left out: the demonstration failed before the hand-over
+    gaze: str = "policy"
 
     def to_dict(self) -> dict:
         from google.protobuf import json_format
@@ -200,6 +207,7 @@ class Evaluation:
         out["initial_poses"] = self.starts_source
         out["trial_results"] = [asdict(t) for t in self.trials]
         out["handoff"], out["not_handed_over"] = self.handoff, self.not_handed_over
+        out["gaze"] = self.gaze
         if self.ceiling is not None:
             out["ceiling"] = self.ceiling
         return out
@@ -305,12 +313,18 @@ def evaluate(
             runtime = PolicyRuntime(
                 robot, loaded, rule=config.rule, control_hz=config.control_hz, last_subtask=config.until
             )
+            learned = loaded.policy
+            if config.gaze == "oracle":
+                from services.robot.oracle_gaze import OracleGaze
+
+                learned = OracleGaze(learned, robot)
+                runtime.policy = replace(loaded, policy=learned)
             if demos is not None:
                 from services.robot.ceiling import Handoff  # ceiling imports this module
             for i, start in enumerate(starts):
                 if demos is not None:
                     oracle = demos.oracle(demos.record(start.seed))
-                    runtime.policy = replace(loaded, policy=Handoff(oracle, loaded.policy, config.handoff))
+                    runtime.policy = replace(loaded, policy=Handoff(oracle, learned, config.handoff))
                 trial, run = run_trial(i, start, robot, runtime, writer, config.subtasks)
                 trials.append(trial)
                 acted = zip(run.inference_ms, run.inference_subtasks, strict=True)
@@ -340,6 +354,7 @@ def evaluate(
         starts_source=how,
         handoff=config.handoff,
         not_handed_over=len(trials) - len(scored),
+        gaze=config.gaze,
     )
 
 
@@ -412,6 +427,12 @@ def markdown_table(ev: Evaluation) -> str:
             f"this runtime, and success is cumulative from {ev.handoff}; {ev.not_handed_over} trial(s) left "
             "out because the demonstration failed before the hand-over. The ceiling and paper rows are "
             "the whole task's.",
+            "",
+        ]
+    if ev.gaze == "oracle":
+        lines += [
+            "Oracle gaze: every step's foveae were cut at the demonstrator's fixation target as the twin's "
+            "cameras see it (no gaze MDN error); the rest of each chain is the policy's.",
             "",
         ]
     first = SUBTASKS.index(scored[0]) if scored else 0

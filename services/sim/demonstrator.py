@@ -108,7 +108,7 @@ class Demonstrator:
             gripper_m={"left": GRIPPER_OPEN_MAX_M, "right": GRIPPER_OPEN_MAX_M},
             subtask="GraspBottle",
             active_arm="right",
-            gaze_target_m=self._bottle_grasp_point(),
+            gaze_target_m=self.world.bottle_grasp_point_m(),
         )
         self._felt_torque_nm = 0.0
         self._cap_grasp = np.eye(4)  # set by GraspCap, used by Rotate's regrasps
@@ -145,12 +145,6 @@ class Demonstrator:
 
     def _noisy(self, point_m: np.ndarray, std_m: float) -> np.ndarray:
         return point_m + self.rng.normal(0.0, std_m, 3)
-
-    def _bottle_grasp_point(self) -> np.ndarray:
-        return (
-            self.world.world_from_bottle()[:3, :3] @ (0, 0, self.world.spec.grasp_height_m)
-            + self.world.world_from_bottle()[:3, 3]
-        )
 
     def _seconds(self, base_s: float) -> float:
         return base_s / self.speed * float(self.rng.uniform(0.9, 1.1))
@@ -217,7 +211,7 @@ class Demonstrator:
         cfg, arm = self.config, "right"
         self._pedal("GraspBottle", "start")
         self.cmd.active_arm = arm
-        point = self._noisy(self._bottle_grasp_point(), cfg.perception_noise_m)
+        point = self._noisy(self.world.bottle_grasp_point_m(), cfg.perception_noise_m)
         point[2] += self.rng.uniform(-0.01, 0.01)
         self.cmd.gaze_target_m = point.copy()
         a = self._bottle_approach_dir()

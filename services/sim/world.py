@@ -344,6 +344,16 @@ class SimWorld:
     def world_cap_centre_m(self) -> np.ndarray:
         return self.data.xpos[self.cap_body].copy()
 
+    def bottle_grasp_point_m(self) -> np.ndarray:
+        """Where on the bottle's axis the right hand grasps it (the spec's grasp height), world frame."""
+        pose = self.world_from_bottle()
+        return pose[:3, :3] @ (0, 0, self.spec.grasp_height_m) + pose[:3, 3]
+
+    def gaze_target_m(self, subtask: str) -> np.ndarray:
+        """The point the demonstrator fixates during `subtask` (services.sim.demonstrator), without its
+        perception and fixational noise: the bottle's grasp point, then the cap."""
+        return self.bottle_grasp_point_m() if subtask == "GraspBottle" else self.world_cap_centre_m()
+
     def cap_angle_rad(self) -> float:
         """How far the cap has turned open (rad, counter-clockwise seen from above the bottle)."""
         return float(self.data.qpos[self._cap_qpos])
