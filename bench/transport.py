@@ -174,9 +174,7 @@ def main() -> None:
         f"I/O threads {io_us:.1f} µs (CRC32, zstd, SHA-256 and the writes of the shard, "
         f"each JPEG once, in its eye's Foxglove channel), Zenoh's rx threads {rx_us:.1f} µs; the raw "
         f"subscriber only takes the bytes ({raw_us:.1f} µs). With a whole core the writer thread alone "
-        f"would pass ~{ceiling / 1e3:.0f} k msg/s. For every second of CPU it had, the writer thread spent "
-        f"{delays.get(WRITER, 0.0) / max(writer_cpu, 1e-9):.2f} s ready to run but waiting for a core "
-        "(schedstat): what it lacks is CPU, which the stations, the router and the neighbours share."
+        f"would pass ~{ceiling / 1e3:.0f} k msg/s. " + _writer_wait(delays, writer_cpu, per_msg_us)
     )
     med_at = {n: statistics.median(r["bytes_per_s"] for r in at) / 1e6 for n, at in raws_at.items()}
     report.note(
@@ -225,6 +223,23 @@ def main() -> None:
     acks = [x for m in m2rs for x in m["ack_latency_ms"]]
     report.add(Row("end event → Ack under burst load, p50", percentile(acks, 50), "ms"))
     finish(report, args)
+
+
+def _writer_wait(delays: dict[str, float], writer_cpu: float, per_msg_us: float) -> str:
+    """What the writer thread's wait for a core (schedstat) says bounds it."""
+    wait = delays.get(WRITER, 0.0) / max(writer_cpu, 1e-9)
+    said = f"For every second of CPU it had, the writer thread spent {wait:.2f} s ready to run but waiting "
+    if wait >= 0.5:
+        return said + (
+            "for a core (schedstat): what it lacks is CPU, which the stations, the router and the neighbours "
+            "share."
+        )
+    others = sum(v for k, v in delays.items() if k != WRITER)
+    return said + (
+        "for a core (schedstat): it had one most of the time, so its own CPU per message "
+        f"({per_msg_us:.1f} µs) bounds the goodput; the ingest's other threads, which it outranks, waited "
+        f"{others:.2f} s in all."
+    )
 
 
 def mix(tpl) -> str:
