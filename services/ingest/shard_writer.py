@@ -51,6 +51,7 @@ from services.ingest.mcap_records import (
 
 log = logging.getLogger("m2r.ingest")
 
+_MESSAGE = int(Opcode.MESSAGE)  # struct packs a plain int in half the time of the IntEnum member
 PARTIAL_SUFFIX = ".mcap.partial"
 FINAL_SUFFIX = ".mcap"
 
@@ -221,7 +222,7 @@ class ShardWriter:
         """Append a message of a data (non-image) channel: the hot path, one per received sample."""
         batch = self._data
         n = len(data)
-        batch.parts.append(MESSAGE_HEADER.pack(Opcode.MESSAGE, MESSAGE_FIXED + n, channel, sequence,
+        batch.parts.append(MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence,
                                                 log_time, log_time))  # fmt: skip
         batch.parts.append(data)
         entries = batch.index[channel]
@@ -240,7 +241,7 @@ class ShardWriter:
         """Append a message whose data is the concatenation of `data` (kept as parts: no copy); the caller
         closes the chunk."""
         n = sum(len(d) for d in data)
-        head = MESSAGE_HEADER.pack(Opcode.MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
+        head = MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
         batch.parts.append(head)
         batch.parts += data
         batch.index[channel] += (log_time, batch.size)
