@@ -43,7 +43,7 @@ MAX_CHUNK_BYTES = 1 << 30
 @dataclass
 class ShardContents:
     metadata: dict[str, str]
-    # stream → [(seq, payload bytes)] sorted by seq (payloads exactly as stored).
+    # stream → [(seq, payload bytes)] sorted by seq (payloads as received: stereo frames joined back).
     messages: dict[str, list[tuple[int, bytes]]]
     # eye ("left", "right") → number of foxglove.CompressedImage messages.
     images: dict[str, int]
