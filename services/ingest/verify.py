@@ -3,8 +3,8 @@
 Each catalogued shard is re-read from its first byte: size and sha256 against the catalog, every chunk's
 CRC and the data section's CRC (when the writer computed one), a footer, per-stream message counts
 against the catalog and against the file's own summary statistics, no seq stored twice, one Foxglove
-image per eye per stereo frame, and the metadata record naming the same episode. A finished shard on
-disk with no catalog row is a problem too.
+image per eye per stereo frame (each frame's JPEGs live only there), and the metadata record naming the
+same episode. A finished shard on disk with no catalog row is a problem too.
 """
 
 from __future__ import annotations
@@ -15,11 +15,13 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
+from services.common import wire
+from services.common.errors import WireError
 from services.common.keys import STREAMS
 from services.ingest.catalog import Catalog, EpisodeRecord
 from services.ingest.commit import file_sha256
-from services.ingest.mcap_records import CHANNEL_IDS, STREAM_TOPICS
-from services.ingest.shard_reader import READ_ERRORS, salvage_chunks
+from services.ingest.mcap_records import CHANNEL_IDS, EYE_TOPICS, STREAM_TOPICS
+from services.ingest.shard_reader import READ_ERRORS, Salvage, salvage_chunks
 from services.ingest.shard_writer import FINAL_SUFFIX, PARTIAL_SUFFIX
 
 
@@ -42,6 +44,23 @@ class VerifyReport:
     @property
     def ok(self) -> bool:
         return all(c.ok for c in self.checks)
+
+
+def stereo_problems(salvage: Salvage) -> list[str]:
+    """Stereo frames that come back without an eye's JPEG: /stereo stores a frame without them, so an eye
+    image missing from the file is that JPEG lost (mcap_records)."""
+    missing: collections.Counter[str] = collections.Counter()
+    for stream, record in salvage.messages:
+        if stream != "stereo":
+            continue
+        try:
+            frame = wire.decode(wire.STREAM_MESSAGES["stereo"], salvage.payload(stream, record))
+        except WireError as e:
+            return [f"stereo seq {record.sequence}: {e}"]
+        for eye in EYE_TOPICS:
+            if not getattr(frame, eye).jpeg:
+                missing[eye] += 1
+    return [f"{n} stereo frame(s) without a {eye} JPEG" for eye, n in missing.items()]
 
 
 def verify_record(home: Path, record: EpisodeRecord) -> ShardCheck:
@@ -82,6 +101,7 @@ def verify_record(home: Path, record: EpisodeRecord) -> ShardCheck:
     for eye, n in salvage.images.items():
         if n > counts["stereo"]:
             problems.append(f"{n} {eye} images for {counts['stereo']} stereo frames")
+    problems.extend(stereo_problems(salvage))
     if sum(counts.values()) != record.messages:
         problems.append(f"{sum(counts.values())} messages in the file, catalog says {record.messages} in all")
 

@@ -280,3 +280,16 @@ def test_a_frame_stored_whole_by_an_earlier_writer_reads_back_as_stored() -> Non
     rest = without_jpegs(stored)
     joined = stereo_with_jpegs(StereoFrame.FromString(rest), images, rest)
     assert StereoFrame.FromString(joined).left.jpeg == images["left"]
+
+
+def test_verify_names_a_stereo_frame_whose_eye_image_is_missing(tmp_path: Path) -> None:
+    from services.ingest.shard_reader import salvage_chunks
+    from services.ingest.verify import stereo_problems
+
+    episode = build_episode("st-1", COUNTS)
+    shard = write(tmp_path / "e.mcap.partial", episode).finish({}, tmp_path / "e.mcap")
+    salvage = salvage_chunks(shard.path)
+    assert stereo_problems(salvage) == []
+    right = salvage.eyes._records["right"]
+    del right[next(iter(right))]  # as if that eye's record were lost: the frame keeps no right JPEG
+    assert stereo_problems(salvage) == ["1 stereo frame(s) without a right JPEG"]
