@@ -233,7 +233,8 @@ class IngestService:
         # Only this thread is raised: the commit and shard I/O threads, started before, keep the process's
         # priority (a thread inherits its creator's nice).
         start_io_threads()
-        self.writer_nice = set_thread_nice(self.settings.writer_nice)
+        nice = self.settings.writer_nice
+        self.writer_nice = set_thread_nice(nice, asked=nice != IngestSettings().writer_nice)
         self._started.set()
         next_tick = next_status = last_sample_s = 0.0
         try:
@@ -314,8 +315,10 @@ class IngestService:
         return self._inbox.waits
 
 
-def set_thread_nice(nice: int) -> int:
+def set_thread_nice(nice: int, *, asked: bool = True) -> int:
     """Give the calling thread `nice` (Linux: a thread's own nice value) where permitted; its nice after.
+    A refusal is a warning when the value was `asked` for, else (the default, for a user without the
+    privilege) a line at info level.
 
     Measured in bench/transport.py (docs/benchmarks.md §1): on the 2-core bench machine, where stations
     and router share the ingest's cores, the writer thread at nice -10 commits more under a burst than at
@@ -331,7 +334,8 @@ def set_thread_nice(nice: int) -> int:
     try:
         os.setpriority(os.PRIO_PROCESS, tid, nice)
     except OSError as e:
-        log.warning(
+        log.log(
+            logging.WARNING if asked else logging.INFO,
             "the writer thread stays at nice %d: setting [ingest] writer_nice = %d needs CAP_SYS_NICE or a "
             "RLIMIT_NICE that allows it (LimitNICE=%d in the systemd unit): %s",
             current,

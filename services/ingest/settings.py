@@ -47,8 +47,8 @@ class IngestSettings:
     # Nice value of the writer thread, the ingest's one serial stage: where the ingest shares its cores
     # (with stations, a router or a trainer on the box) every time it loses its core the whole pipeline
     # waits. Below the process's own nice it needs CAP_SYS_NICE or RLIMIT_NICE (the unit's LimitNICE=);
-    # without either the writer keeps the process's priority and the ingest says so at start. 0 with a
-    # process at nice 0: leave it.
+    # without either the writer keeps the process's priority and the ingest says so at start (a warning
+    # when this was set, an info line for the default). 0 with a process at nice 0: leave it.
     writer_nice: int = field(default=-10, metadata=limits(min=-20, max=19))
 
     def __post_init__(self) -> None:

@@ -44,3 +44,16 @@ def test_a_refused_priority_leaves_the_ingest_running_and_says_why(
         assert ingest.writer_nice == own == nice_of(ingest._thread.native_id)
         assert ingest.status().ingest_id  # it runs
     assert any("writer_nice" in r.getMessage() and "not permitted" in r.getMessage() for r in caplog.records)
+
+
+def test_the_default_priority_refused_is_an_info_line_not_a_warning(
+    router, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    def refuse(*_args) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(service_module.os, "setpriority", refuse)
+    with caplog.at_level(logging.INFO, "m2r.ingest"), running_ingest(router.endpoint, tmp_path) as ingest:
+        assert ingest.writer_nice == nice_of(ingest._thread.native_id)
+    said = [r for r in caplog.records if "writer_nice" in r.getMessage()]
+    assert said and all(r.levelno == logging.INFO for r in said)
