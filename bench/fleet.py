@@ -124,6 +124,7 @@ def run_raw(
             "load1": sampler.load1,
         },
         "publish_s": max(s["last_put_ns"] for s in st) / 1e9 - first / 1e9,
+        "nice": res.get("nice", 0),  # what the subscriber ran at (a refused --nice leaves it)
     }
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import threading
 import time
 from pathlib import Path
@@ -31,7 +32,10 @@ def main() -> None:
     p.add_argument("--nice", type=int, help="run at this nice value (set before Zenoh starts its threads)")
     args = p.parse_args()
     if args.nice is not None:  # Linux: the calling thread's; every thread started after inherits it
-        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+        except OSError as e:  # below 0 it needs privileges: the run says what it ran at
+            print(f"raw_sub: staying at nice {os.getpriority(os.PRIO_PROCESS, 0)}: {e}", file=sys.stderr)
     state = {"n": 0, "bytes": 0, "first": 0, "last": 0}
     done = threading.Event()
 
@@ -62,6 +66,7 @@ def main() -> None:
                 "first_ns": state["first"],
                 "last_ns": state["last"],
                 "cpu_s": cpu,
+                "nice": os.getpriority(os.PRIO_PROCESS, 0),
             }
         )
     )

@@ -93,11 +93,12 @@ def main() -> None:
     cols = ["run", "MB/s", "k msg/s", "s", "messages", "CPU % sub/ingest", "CPU % router", "CPU % stations"]
     rows = []
     for i, m in enumerate(m2rs):
-        for n, at in raws_at.items():
+        for at in raws_at.values():
             r = at[i]
+            baseline = " (the pair's baseline)" if r is raws[i] else ""
             rows.append(
                 [
-                    f"raw zenoh #{i + 1}, nice {n}" + (" (the pair's baseline)" if r is raws[i] else ""),
+                    f"raw zenoh #{i + 1}, nice {r['nice']}{baseline}",
                     r["bytes_per_s"] / 1e6,
                     r["msgs_per_s"] / 1e3,
                     r["seconds"],
@@ -176,7 +177,7 @@ def main() -> None:
         f"subscriber only takes the bytes ({raw_us:.1f} µs). With a whole core the writer thread alone "
         f"would pass ~{ceiling / 1e3:.0f} k msg/s. " + _writer_wait(delays, writer_cpu, per_msg_us)
     )
-    med_at = {n: statistics.median(r["bytes_per_s"] for r in at) / 1e6 for n, at in raws_at.items()}
+    med_at = {at[0]["nice"]: statistics.median(r["bytes_per_s"] for r in at) / 1e6 for at in raws_at.values()}
     report.note(
         f"Priorities: the ingest's writer thread ran at nice {ing.get('writer_nice')} (the default of "
         "`[ingest] writer_nice`; below 0 it needs root, CAP_SYS_NICE or the unit's LimitNICE), the stations, "
