@@ -8,7 +8,7 @@ Layout of a shard (channel ids are fixed, so a torn file's chunks can be read wi
     metadata "m2r.episode"                      counters and labels, written at commit
 
 Each JPEG is stored once, where Foxglove shows it: a stereo frame is split at write
-(`stereo_without_jpegs`) and joined back at read (`stereo_with_jpegs`, by the records' sequence), so a
+(`stereo_without_jpegs`) and joined back at read (`put_back_jpegs`, by the records' sequence), so a
 reader gets the frame as received. Storing the JPEGs in /stereo too, as shards written before did (the
 join leaves such frames as they are), made a shard 1.6× its payload, and the second copy's CRC, hash and
 write cost the ingest a sixth of its goodput in the transport benchmark (bench/transport.py).
@@ -129,17 +129,17 @@ def stereo_without_jpegs(frame: StereoFrame) -> bytes:
     return rest.SerializeToString()
 
 
-def stereo_with_jpegs(frame: StereoFrame, jpegs: dict[str, bytes], stored: bytes) -> bytes:
-    """A stereo frame as received: `frame` (decoded from the `stored` /stereo bytes) with each eye's JPEG
-    from its foxglove image (`jpegs`, eye → JPEG bytes, where the shard has that eye's image). An eye that
-    still carries its JPEG (shards written before the split) keeps it; nothing to put back → `stored`."""
+def put_back_jpegs(frame: StereoFrame, jpegs: dict[str, bytes]) -> bool:
+    """Undo `stereo_without_jpegs` on `frame` (decoded from /stereo, changed in place): each eye's JPEG from
+    its foxglove image (`jpegs`, eye → JPEG bytes, where the shard has that eye's image). An eye that still
+    carries its JPEG (shards written before the split) keeps it. Whether anything was put back."""
     joined = False
     for eye, jpeg in jpegs.items():
         camera = getattr(frame, eye)
         if jpeg and not camera.jpeg:
             camera.jpeg = jpeg
             joined = True
-    return frame.SerializeToString() if joined else stored
+    return joined
 
 
 def message_index(channel_id: int, entries: list[int]) -> bytes:

@@ -1,7 +1,7 @@
 """Reading shards back: the messages of each stream, the Foxglove images, the metadata record.
 
 Stereo frames come back as received: /stereo stores them without their JPEGs, which are joined back from
-the eyes' Foxglove images by sequence (mcap_records.stereo_with_jpegs).
+the eyes' Foxglove images by sequence (mcap_records.put_back_jpegs).
 
 `salvage_chunks` reads a file that may be torn (a killed writer) or damaged, chunk by chunk, keeping
 every chunk that is complete and passes its CRC; recovery and `m2r shards verify` both use it.
@@ -26,7 +26,7 @@ from services.ingest.mcap_records import (
     EYE_TOPICS,
     METADATA_NAME,
     STREAM_OF_CHANNEL,
-    stereo_with_jpegs,
+    put_back_jpegs,
 )
 
 # What a torn or damaged file can raise while its records are parsed. A damaged length field makes mcap
@@ -94,19 +94,31 @@ class _EyeImages:
     def counts(self) -> dict[str, int]:
         return {eye: len(records) for eye, records in self._records.items()}
 
-    def join(self, stereo: Message, frame=None) -> bytes:
-        """The /stereo record's frame as received, its eyes' JPEGs put back (`frame`: the record decoded,
-        if the caller has it; it is changed). WireError for a record that does not decode."""
+    def _jpegs(self, sequence: int) -> dict[str, bytes]:
+        """Eye → the JPEG of that eye's image of the frame `sequence` (eyes without one left out)."""
         jpegs = {}
         for eye, records in self._records.items():
-            image = records.get(stereo.sequence)
+            image = records.get(sequence)
             if image is not None:
                 jpegs[eye] = wire.decode(CompressedImage, image.data).data
+        return jpegs
+
+    def frame(self, stereo: Message, frame=None):
+        """The /stereo record's frame decoded, its eyes' JPEGs put back (`frame`: the record decoded, if the
+        caller has it; it is changed). WireError for a record that does not decode."""
+        if frame is None:
+            frame = wire.decode(wire.STREAM_MESSAGES["stereo"], stereo.data)
+        put_back_jpegs(frame, self._jpegs(stereo.sequence))
+        return frame
+
+    def join(self, stereo: Message, frame=None) -> bytes:
+        """The /stereo record's frame as received (its bytes as stored where nothing was split off)."""
+        jpegs = self._jpegs(stereo.sequence)
         if not jpegs:
             return stereo.data
         if frame is None:
             frame = wire.decode(wire.STREAM_MESSAGES["stereo"], stereo.data)
-        return stereo_with_jpegs(frame, jpegs, stereo.data)
+        return frame.SerializeToString() if put_back_jpegs(frame, jpegs) else stereo.data
 
 
 @dataclass
@@ -130,6 +142,10 @@ class Salvage:
     def payload(self, stream: str, record: Message) -> bytes:
         """A kept message's payload as received (a stereo frame with its eyes' JPEGs put back)."""
         return self.eyes.join(record) if stream == "stereo" else record.data
+
+    def stereo_frame(self, record: Message):
+        """A kept /stereo record decoded, its eyes' JPEGs put back."""
+        return self.eyes.frame(record)
 
 
 def salvage_chunks(path: Path) -> Salvage:

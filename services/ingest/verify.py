@@ -15,7 +15,6 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from services.common import wire
 from services.common.errors import WireError
 from services.common.keys import STREAMS
 from services.ingest.catalog import Catalog, EpisodeRecord
@@ -54,7 +53,7 @@ def stereo_problems(salvage: Salvage) -> list[str]:
         if stream != "stereo":
             continue
         try:
-            frame = wire.decode(wire.STREAM_MESSAGES["stereo"], salvage.payload(stream, record))
+            frame = salvage.stereo_frame(record)
         except WireError as e:
             return [f"stereo seq {record.sequence}: {e}"]
         for eye in EYE_TOPICS:

@@ -29,13 +29,20 @@ def test_only_the_writer_thread_takes_writer_nice(router, tmp_path: Path) -> Non
     assert nice_of(threading.get_native_id()) == own
 
 
-def test_a_refused_priority_leaves_the_ingest_running_and_says_why(
-    router, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+@pytest.fixture
+def refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """setpriority refused, as for a user without CAP_SYS_NICE."""
+
     def refuse(*_args) -> None:
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(service_module.os, "setpriority", refuse)
+
+
+@pytest.mark.usefixtures("refused")
+def test_a_refused_priority_leaves_the_ingest_running_and_says_why(
+    router, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     own = nice_of(threading.get_native_id())
     with (
         caplog.at_level(logging.WARNING, "m2r.ingest"),
@@ -46,13 +53,10 @@ def test_a_refused_priority_leaves_the_ingest_running_and_says_why(
     assert any("writer_nice" in r.getMessage() and "not permitted" in r.getMessage() for r in caplog.records)
 
 
+@pytest.mark.usefixtures("refused")
 def test_the_default_priority_refused_is_an_info_line_not_a_warning(
-    router, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+    router, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    def refuse(*_args) -> None:
-        raise PermissionError(1, "Operation not permitted")
-
-    monkeypatch.setattr(service_module.os, "setpriority", refuse)
     with caplog.at_level(logging.INFO, "m2r.ingest"), running_ingest(router.endpoint, tmp_path) as ingest:
         assert ingest.writer_nice == nice_of(ingest._thread.native_id)
     said = [r for r in caplog.records if "writer_nice" in r.getMessage()]

@@ -29,7 +29,7 @@ from services.ingest.mcap_records import (
     IMAGE_CHANNELS,
     STREAM_OF_CHANNEL,
     foxglove_image_parts,
-    stereo_with_jpegs,
+    put_back_jpegs,
 )
 from services.ingest.shard_writer import ShardWriter
 from services.ingest.validate import validate_stored
@@ -276,10 +276,10 @@ def test_a_frame_stored_whole_by_an_earlier_writer_reads_back_as_stored() -> Non
     episode = build_episode("st-1", {"stereo": 2})
     stored = next(p for s, _, p in episode.order if s == "stereo")
     images = {"left": b"\xff\xd8other", "right": b"\xff\xd8other"}
-    assert stereo_with_jpegs(StereoFrame.FromString(stored), images, stored) == stored
-    rest = without_jpegs(stored)
-    joined = stereo_with_jpegs(StereoFrame.FromString(rest), images, rest)
-    assert StereoFrame.FromString(joined).left.jpeg == images["left"]
+    whole = StereoFrame.FromString(stored)
+    assert not put_back_jpegs(whole, images) and whole.SerializeToString() == stored
+    rest = StereoFrame.FromString(without_jpegs(stored))
+    assert put_back_jpegs(rest, images) and rest.left.jpeg == images["left"]
 
 
 def test_verify_names_a_stereo_frame_whose_eye_image_is_missing(tmp_path: Path) -> None:
