@@ -1,10 +1,12 @@
 """3. Shard writing vs the disk: the ingest's MCAP writer against a plain sequential write of the same bytes.
 
-m2r: services.ingest.shard_writer.ShardWriter, as the ingest drives it: one `write` per accepted message
-(decoded beforehand, as validation does) on one thread, then `finish` (the last chunks, metadata,
-summary, fsync, rename, directory fsync) on one of COMMIT_THREADS threads, as the ingest's CommitPool
-runs it, while the next episode is written; its chunks are checksummed, compressed, hashed and written
-by the writer's shard I/O threads, as in the ingest. The run ends when the last shard is durable.
+m2r: services.ingest.shard_writer.ShardWriter, as the ingest's batch path drives it: one `add` per data
+message (its channel and 32-bit sequence resolved beforehand, as the path's key cache has them) and one
+`write` per stereo frame or event (decoded beforehand, as validation does), on one thread, then `finish`
+(the last chunks, metadata, summary, fsync, rename, directory fsync) on one of COMMIT_THREADS threads, as
+the ingest's CommitPool runs it, while the next episode is written; its chunks are checksummed,
+compressed, hashed and written by the writer's shard I/O threads, as in the ingest. The run ends when
+the last shard is durable.
 Baseline: the shard files it produced, read into memory first, written again with plain 1 MiB `write`s
 + fsync + close, one file per shard, into the same directory. The rate is shard bytes per second; runs
 alternate so both see the same load. CPU is measured per thread (the writing thread, the shard I/O
@@ -30,7 +32,11 @@ from bench.template import Replayer, Template, ensure
 
 
 def _messages(rep: Replayer, episodes: int):
-    from services.ingest.validate import decode_payload
+    """Each episode's messages as the writer gets them: ("add", channel, seq32, wall, payload) for data
+    streams (services/ingest/batch.py stores those with `add`), ("write", stream, payload, message, seq,
+    wall) for the rest."""
+    from services.ingest.mcap_records import STREAM_CHANNEL
+    from services.ingest.validate import HEADER_ONLY_STREAMS, decode_payload
 
     out = []
     for _ in range(episodes):
@@ -39,9 +45,17 @@ def _messages(rep: Replayer, episodes: int):
         for i in range(len(rep)):
             stream, payload = rep.build(i, "disk", uid, time.time_ns())
             m = decode_payload(stream, payload)
-            msgs.append((stream, payload, m, m.header.seq, m.header.capture_wall_ns))
+            seq, wall = m.header.seq, m.header.capture_wall_ns
+            if stream in HEADER_ONLY_STREAMS:
+                msgs.append(("add", STREAM_CHANNEL[stream], seq & 0xFFFFFFFF, wall, payload))
+            else:
+                msgs.append(("write", stream, payload, m, seq, wall))
         out.append((uid, msgs))
     return out
+
+
+def _payload_bytes(episodes) -> int:
+    return sum(len(m[4] if m[0] == "add" else m[2]) for _, msgs in episodes for m in msgs)
 
 
 def _io_cpu_s() -> float:
@@ -91,8 +105,9 @@ def write_mcap(
         profiler.enable()
     for uid, msgs in episodes:
         w = ShardWriter(partial_path(directory, "disk", uid), chunk_bytes=chunk_bytes)
-        for stream, payload, message, seq, wall in msgs:
-            w.write(stream, payload, message, seq, wall)
+        add, write = w.add, w.write
+        for how, *args in msgs:
+            (add if how == "add" else write)(*args)
         final = final_path(directory, "disk", uid)
         if commits is None:
             finished.append(w.finish({"bench": "disk"}, final))
@@ -141,7 +156,7 @@ def main() -> None:
     n_eps = 6 if args.quick else 20
     reps = 5 if args.quick else 7
     episodes = _messages(rep, n_eps)
-    payload = sum(len(m[1]) for _, msgs in episodes for m in msgs)
+    payload = _payload_bytes(episodes)
     root = args.work / "disk"
     mcap_t, plain_t, shard_bytes, writer_cpu, io_cpu, commit_cpu = [], [], 0, [], [], []
     _io_cpu_s()  # starts the I/O threads outside the timing

@@ -25,7 +25,7 @@ records. The data section's CRC in DataEnd is 0 ("not computed", as mcap's Write
 it would be a third pass over every byte after the chunk CRCs and the SHA-256, which covers the whole
 file and which `m2r shards verify` checks against the catalog.
 
-Compression: zstd (level 1) for data chunks, none for JPEG chunks. Messages are batched by kind, image
+Compression: zstd (level -1) for data chunks, none for JPEG chunks. Messages are batched by kind, image
 messages (/stereo and the two foxglove channels) apart from the rest, and a batch becomes one chunk when
 its records reach `chunk_bytes` (a stereo frame's three records always in one chunk), so every chunk holds
 one kind.
@@ -33,8 +33,9 @@ one kind.
 Why not mcap's `Writer`: it frames every Message record in Python (a dataclass, a BytesIO record builder,
 per-message statistics), measured as the shard writer's bound (61 % of its time before this layout), it
 applies one codec to every chunk, and it copies each chunk twice more. Here the records written per
-message or per chunk — Message, MessageIndex and the Chunk record's header — are packed with `struct`
-(`MESSAGE_HEADER`, `message_index`, `chunk_header`); every other record (Header, Schema, Channel,
+message or per chunk are packed with `struct` (the Message header, `MESSAGE_HEADER`, and the Chunk
+record's, `chunk_header`) or numpy (the MessageIndex records, read off the chunk's Message headers:
+`message_indexes`, so adding a message keeps no index); every other record (Header, Schema, Channel,
 ChunkIndex, Metadata, MetadataIndex, Statistics, DataEnd, SummaryOffset, Footer) is written by mcap's
 own record classes. tests/ingest/test_shard_format.py reads the result back with mcap's seeking and
 streaming readers and checks every index against the records it points at. A stereo frame's two
@@ -51,7 +52,9 @@ import functools
 import struct
 import threading
 import zlib
+from typing import NamedTuple
 
+import numpy as np
 import zstandard
 from google.protobuf.message import Message
 from mcap.data_stream import RecordBuilder
@@ -91,7 +94,7 @@ STREAM_CHANNEL: dict[str, int] = {s: CHANNEL_IDS[t] for s, t in STREAM_TOPICS.it
 IMAGE_CHANNELS: frozenset[int] = frozenset(
     {CHANNEL_IDS["/stereo"], *(CHANNEL_IDS[t] for t in EYE_TOPICS.values())}
 )
-ZSTD_LEVEL = 1  # ~1.7x level 3's speed on these chunks for a 3 % larger output (measured)
+ZSTD_LEVEL = -1  # a fast level: ~1.4x level 1's speed on these chunks for 3 % more bytes (measured)
 
 # Message record: opcode, record length, channel id, sequence, log_time, publish_time; then the data.
 MESSAGE_HEADER = struct.Struct("<BQHIQQ")
@@ -142,10 +145,52 @@ def put_back_jpegs(frame: StereoFrame, jpegs: dict[str, bytes]) -> bool:
     return joined
 
 
-def message_index(channel_id: int, entries: list[int]) -> bytes:
-    """A MessageIndex record: channel id, then (log_time, offset) pairs, `entries` flat."""
-    n = len(entries)
-    return struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, channel_id, 8 * n, *entries)
+# The Message record header as numpy reads it, so a chunk's index comes from its headers in a few C calls
+# (message_indexes) instead of per-message bookkeeping on the thread adding messages.
+_HEADER_DTYPE = np.dtype(
+    [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"),
+     ("publish_time", "<u8")]
+)  # fmt: skip
+assert _HEADER_DTYPE.itemsize == MESSAGE_HEADER.size
+_INDEX_HEAD = struct.Struct("<BQHI")  # MessageIndex: opcode, record length, channel id, entries' byte length
+
+
+class ChunkIndexing(NamedTuple):
+    """What a chunk's Message headers say of it: its MessageIndex records and the ChunkIndex figures."""
+
+    indexes: list[tuple[int, bytes]]  # (channel id, MessageIndex record), ascending channel ids
+    counts: list[tuple[int, int]]  # (channel id, messages)
+    count: int
+    start: int  # least log_time
+    end: int  # greatest log_time
+    size: int  # bytes of the records the headers account for
+
+
+def message_indexes(heads: bytes) -> ChunkIndexing:
+    """Index a chunk from the Message record headers of its records, in record order, concatenated.
+
+    Each header holds its record's length, so the records' offsets are a running sum; a channel's
+    MessageIndex lists its (log_time, offset) pairs in record order, as mcap's Writer writes them.
+    """
+    h = np.frombuffer(heads, _HEADER_DTYPE)
+    if not len(h) or (h["opcode"] != Opcode.MESSAGE).any():
+        raise ValueError("a chunk's headers must be one or more Message record headers")
+    sizes = h["length"] + 9  # the length counts what follows the opcode and itself
+    log_time = h["log_time"]
+    order = np.argsort(h["channel"], kind="stable")  # by channel, record order within one
+    entries = np.empty((len(h), 2), "<u8")
+    entries[:, 0] = log_time[order]
+    entries[:, 1] = (np.cumsum(sizes) - sizes)[order]
+    per_channel = np.bincount(h["channel"])
+    body = entries.tobytes()
+    indexes, counts, at = [], [], 0
+    for ch in np.flatnonzero(per_channel).tolist():
+        n = int(per_channel[ch])
+        part = body[16 * at : 16 * (at + n)]
+        indexes.append((ch, _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + len(part), ch, len(part)) + part))
+        counts.append((ch, n))
+        at += n
+    return ChunkIndexing(indexes, counts, len(h), int(log_time.min()), int(log_time.max()), int(sizes.sum()))
 
 
 def chunk_header(start: int, end: int, size: int, crc: int, compression: bytes, data_size: int) -> bytes:
@@ -237,21 +282,22 @@ def closing_records(
 
 
 class Batch:
-    """The records of the chunk being filled, for one codec."""
+    """The records of the chunk being filled, for one codec: Message records only, each its header (packed
+    with MESSAGE_HEADER) followed by its data in one or more parts. Everything the chunk's index needs is
+    in those headers (message_indexes), so adding a message is two appends."""
 
-    __slots__ = ("count", "end", "index", "parts", "size", "start")
+    __slots__ = ("_multipart", "heads", "parts", "size")
 
-    def __init__(self) -> None:
+    def __init__(self, *, multipart: bool = False) -> None:
+        self._multipart = multipart
         self.reset()
 
     def reset(self) -> None:
-        self.parts: list[bytes] = []  # Message record headers and data, alternating
-        # channel id → its MessageIndex entries, flat: log_time, offset in the chunk, log_time, ...
-        self.index: list[list[int]] = [[] for _ in range(len(CHANNEL_IDS) + 1)]
-        self.size = 0  # bytes of the records so far = offset of the next one
-        self.count = 0
-        self.start = NO_TIME
-        self.end = -1
+        self.parts: list[bytes] = []
+        # Where the headers are in parts: None when every message's data is one part (parts alternate
+        # header, data); else the index in parts of each header, appended by whoever adds a message.
+        self.heads: list[int] | None = [] if self._multipart else None
+        self.size = 0  # bytes of the records so far
 
 
 _compressors = threading.local()
@@ -261,14 +307,13 @@ class ChunkJob:
     """A closed batch on its way to the file: encoded on any I/O thread, then appended in order."""
 
     __slots__ = (
-        "compress", "compression", "count", "counts", "data", "end", "head", "index", "indexes", "number",
+        "compress", "compression", "count", "counts", "data", "end", "head", "heads", "indexes", "number",
         "parts", "size", "start",
     )  # fmt: skip
 
     def __init__(self, number: int, compress: bool, batch: Batch) -> None:
         self.number, self.compress = number, compress
-        self.parts, self.index = batch.parts, batch.index
-        self.start, self.end, self.count = batch.start, batch.end, batch.count
+        self.parts, self.heads = batch.parts, batch.heads  # reset() gives the batch new lists
 
     def encode(self) -> None:
         """The Chunk record's header and records, and its MessageIndex records (no file position needed).
@@ -276,7 +321,11 @@ class ChunkJob:
         Few, large C calls: crc32, compress and (later) the write and the hash each release the GIL,
         and taking it back can wait for the thread adding messages.
         """
-        records = b"".join(self.parts)
+        parts, heads = self.parts, self.heads
+        records = b"".join(parts)
+        indexing = message_indexes(b"".join(parts[0::2] if heads is None else [parts[i] for i in heads]))
+        if indexing.size != len(records):  # a header whose length is not its record's: a bug, not data
+            raise RuntimeError(f"chunk records are {len(records)} bytes, their headers say {indexing.size}")
         crc = zlib.crc32(records)
         if self.compress:
             zstd = getattr(_compressors, "zstd", None)
@@ -286,9 +335,9 @@ class ChunkJob:
         else:
             self.compression, self.data = "", records
         self.size = len(records)
+        self.indexes, self.counts = indexing.indexes, indexing.counts
+        self.count, self.start, self.end = indexing.count, indexing.start, indexing.end
         self.head = chunk_header(
             self.start, self.end, self.size, crc, self.compression.encode(), len(self.data)
         )
-        self.indexes = [(ch, message_index(ch, entries)) for ch, entries in enumerate(self.index) if entries]
-        self.counts = [(ch, len(entries) // 2) for ch, entries in enumerate(self.index) if entries]
-        self.parts = self.index = None
+        self.parts = self.heads = None

@@ -52,6 +52,7 @@ from services.ingest.mcap_records import (
 log = logging.getLogger("m2r.ingest")
 
 _MESSAGE = int(Opcode.MESSAGE)  # struct packs a plain int in half the time of the IntEnum member
+_HEADER_SIZE = MESSAGE_HEADER.size
 PARTIAL_SUFFIX = ".mcap.partial"
 FINAL_SUFFIX = ".mcap"
 
@@ -171,7 +172,7 @@ class ShardWriter:
         self._sha256 = hashlib.sha256()
         self._pos = 0
         self._data = Batch()  # data messages: zstd chunks
-        self._images = Batch()  # JPEG-carrying messages: uncompressed chunks
+        self._images = Batch(multipart=True)  # JPEG-carrying messages: uncompressed chunks
         self._chunk_indexes: list[ChunkIndex] = []
         self._channel_counts: dict[int, int] = {}
         self._message_count = 0
@@ -219,40 +220,31 @@ class ShardWriter:
             self._write_chunk(images)
 
     def add(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
-        """Append a message of a data (non-image) channel: the hot path, one per received sample."""
+        """Append a message of a data (non-image) channel: the hot path, one per received sample. Its
+        header is all the chunk's index needs (mcap_records.message_indexes reads them at encode)."""
         batch = self._data
         n = len(data)
-        batch.parts.append(MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence,
-                                                log_time, log_time))  # fmt: skip
-        batch.parts.append(data)
-        entries = batch.index[channel]
-        entries.append(log_time)
-        entries.append(batch.size)
-        batch.size += MESSAGE_HEADER.size + n
-        batch.count += 1
-        if log_time < batch.start:
-            batch.start = log_time
-        if log_time > batch.end:
-            batch.end = log_time
+        parts = batch.parts
+        parts.append(MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time))
+        parts.append(data)
+        batch.size += _HEADER_SIZE + n
         if batch.size >= self._chunk_bytes:
             self._write_chunk(batch)
 
     def _add(self, batch: Batch, channel: int, sequence: int, log_time: int, *data: bytes) -> None:
-        """Append a message whose data is the concatenation of `data` (kept as parts: no copy); the caller
-        closes the chunk."""
+        """Append a message whose data is the concatenation of `data` (kept as parts: no copy) to a
+        multipart batch; the caller closes the chunk."""
         n = sum(len(d) for d in data)
-        head = MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
-        batch.parts.append(head)
+        batch.heads.append(len(batch.parts))
+        batch.parts.append(
+            MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
+        )
         batch.parts += data
-        batch.index[channel] += (log_time, batch.size)
-        batch.size += MESSAGE_HEADER.size + n
-        batch.count += 1
-        batch.start = min(batch.start, log_time)
-        batch.end = max(batch.end, log_time)
+        batch.size += _HEADER_SIZE + n
 
     def _write_chunk(self, batch: Batch) -> None:
         """Hand the batch to the I/O threads as the next chunk; start a new batch."""
-        if not batch.count:
+        if not batch.parts:
             return
         self._raise_error()
         job = ChunkJob(self._jobs_submitted, batch is self._data, batch)
@@ -358,7 +350,7 @@ class ShardWriter:
             self._prepare(job)
         self._wait()
         for batch in (self._data, self._images):
-            if batch.count:
+            if batch.parts:
                 job = ChunkJob(self._jobs_submitted, batch is self._data, batch)
                 batch.reset()
                 self._jobs_submitted += 1

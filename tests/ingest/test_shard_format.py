@@ -27,8 +27,13 @@ from services.ingest import shard_writer
 from services.ingest.mcap_records import (
     CHANNEL_IDS,
     IMAGE_CHANNELS,
+    MESSAGE_FIXED,
+    MESSAGE_HEADER,
     STREAM_OF_CHANNEL,
+    Batch,
+    ChunkJob,
     foxglove_image_parts,
+    message_indexes,
     put_back_jpegs,
 )
 from services.ingest.shard_writer import ShardWriter
@@ -293,3 +298,20 @@ def test_verify_names_a_stereo_frame_whose_eye_image_is_missing(tmp_path: Path) 
     right = salvage.eyes._records["right"]
     del right[next(iter(right))]  # as if that eye's record were lost: the frame keeps no right JPEG
     assert stereo_problems(salvage) == ["1 stereo frame(s) without a right JPEG"]
+
+
+def test_a_chunk_whose_headers_do_not_add_up_is_refused() -> None:
+    """The chunk index is read off the Message headers (message_indexes): headers that are not Message
+    records, or whose lengths do not cover the chunk's bytes, are a bug and must fail loudly, never
+    index the wrong bytes."""
+    head = MESSAGE_HEADER.pack(0x05, MESSAGE_FIXED + 3, 2, 7, 100, 100)
+    assert message_indexes(head).size == len(head) + 3
+    with pytest.raises(ValueError, match="Message record headers"):
+        message_indexes(b"\x06" + head[1:])
+    with pytest.raises(ValueError, match="Message record headers"):
+        message_indexes(b"")
+    batch = Batch()
+    batch.parts += [head, b"abcd"]  # one byte more than the header says
+    job = ChunkJob(0, True, batch)
+    with pytest.raises(RuntimeError, match="headers say"):
+        job.encode()
