@@ -111,16 +111,26 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
+@functools.lru_cache(maxsize=4)  # a stereo frame's two eyes share their stamp
+def _stamp_field(stamp_ns: int) -> bytes:
+    """CompressedImage's field 1, the google.protobuf.Timestamp, serialized."""
+    seconds, nanos = divmod(stamp_ns, 1_000_000_000)
+    stamp = (b"\x08" + _varint(seconds) if seconds else b"") + (b"\x10" + _varint(nanos) if nanos else b"")
+    return b"\x0a" + _varint(len(stamp)) + stamp
+
+
+@functools.lru_cache(maxsize=16)  # one per eye's frame id
+def _format_and_frame_id(frame_id: str) -> bytes:
+    """CompressedImage's fields 3 and 4 (format "jpeg", the frame id), serialized."""
+    name = frame_id.encode()
+    return b"\x1a\x04jpeg" + (b"\x22" + _varint(len(name)) + name if name else b"")
+
+
 def foxglove_image_parts(jpeg: bytes, frame_id: str, stamp_ns: int) -> tuple[bytes, bytes, bytes]:
     """foxglove.CompressedImage{timestamp, data=jpeg, format="jpeg", frame_id} serialized, in three parts
     whose concatenation is exactly CompressedImage(...).SerializeToString() (field-number order; tested),
     so the JPEG bytes are written as they are instead of being copied into a new message."""
-    seconds, nanos = divmod(stamp_ns, 1_000_000_000)
-    stamp = (b"\x08" + _varint(seconds) if seconds else b"") + (b"\x10" + _varint(nanos) if nanos else b"")
-    head = b"\x0a" + _varint(len(stamp)) + stamp + b"\x12" + _varint(len(jpeg))
-    name = frame_id.encode()
-    tail = b"\x1a\x04jpeg" + (b"\x22" + _varint(len(name)) + name if name else b"")
-    return head, jpeg, tail
+    return _stamp_field(stamp_ns) + b"\x12" + _varint(len(jpeg)), jpeg, _format_and_frame_id(frame_id)
 
 
 def stereo_without_jpegs(frame: StereoFrame) -> bytes:
