@@ -26,6 +26,7 @@ import torch
 
 from trainer import batch as K
 from trainer import dist
+from trainer.action_target import ActionTarget
 from trainer.dataset.build import DEFAULT_RATE_HZ, Corpus, build_corpus
 from trainer.dataset.torch_data import stat_name
 from trainer.evaluate import ACTION_KINDS, baseline_metrics
@@ -82,7 +83,7 @@ class TrainOutcome:
 def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: list[SubtaskSpec]) -> Parent:
     """The version to fine-tune from: its weights for each network whose kind and config equal what this
     profile builds (others start fresh), and its normalisation stats. A subtask whose gripper target
-    changed (trainer.gripper_target) starts its action nets and its action stats fresh."""
+    changed (trainer.action_target) starts its action nets and its action stats fresh."""
     root = store.models_root(home)
     version = aliases.resolve(root, policy, name)
     loaded = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
@@ -90,7 +91,8 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
     retargeted = {
         s.subtask
         for s in specs
-        if routes.get(s.subtask, {}).get("gripper", "delta") != profile.gripper_mode(s.subtask)
+        if ActionTarget.from_config(routes.get(s.subtask, {})).learnt
+        != profile.action_target(s.subtask).learnt
     }
     weights, skipped = {}, []
     for spec in specs:

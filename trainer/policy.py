@@ -13,8 +13,9 @@ global_size, the foveae are cut from the view itself (trainer.profiles).
 A subtask trained as an ensemble (Profile.ensemble) lists its members' networks in "members"; each
 member runs the whole chain above on the same step and the robot gets the mean of their actions.
 
-A subtask whose nets predict the gripper's opening to command ("gripper": "target", trainer.gripper_target)
-has it turned back into a Δ against state7's opening, so every route hands the robot a Δ.
+A subtask whose nets predict the gripper's opening to command ("gripper": "target") or the offset to the
+subtask's last pose ("pose": "goal") has it turned back into a Δ (trainer.action_target), so every route
+hands the robot a Δ.
 
     policy_config(specs, profile) → the "subtasks"/"image" part of config.json (trainer side)
     Policy(model_version).act(subtask, view, state7, wrench) → Action (robot side)
@@ -31,7 +32,7 @@ import torch
 from services.common.errors import ConfigError
 from services.kinematics.state import encode10
 from trainer import batch as K
-from trainer.gripper_target import action_from_target
+from trainer.action_target import ActionTarget
 from trainer.networks.foveation import foveate, global_from_view
 from trainer.normalization import Normalization
 from trainer.policy_spec import SubtaskSpec
@@ -50,7 +51,7 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
                 "arm": s.arm,
                 "uses_wrench": s.uses_wrench,
                 "networks": {role: s.network_name(role) for role in s.roles},
-                "gripper": profile.gripper_mode(s.subtask),
+                **profile.action_target(s.subtask).config(),
                 **_members(s, profile.members(s.subtask)),
             }
             for s in specs
@@ -158,8 +159,7 @@ class Policy:
         steps = [self._chain(spec, nets, view, whole, state, ft, gaze, route) for nets in members]
         out = torch.stack([o for o, *_ in steps]).mean(dim=0)
         predicted = self.norm.denormalize(self._stat(subtask, K.ACTION), out.cpu())[0].numpy()
-        # versions from before trainer.gripper_target predict the gripper's Δ
-        action = action_from_target(state7, predicted, spec.get("gripper", "delta"))
+        action = ActionTarget.from_config(spec).step(state7, predicted)
         routes = [r for _, r, _, _ in steps]
         gazes = [g for _, _, g, _ in steps if g is not None]
         p_locals = [p for *_, p in steps if p is not None]

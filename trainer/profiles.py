@@ -22,7 +22,9 @@ robot alike (trainer.dataset.arm_mask; ours), which closes the visual gap there,
 predicts a mixture over the action instead of one action (`action_components`,
 trainer.networks.action_mixture; ours): a regression averaged "turn on" and "let go" into a slip. A
 profile may also have a subtask's nets predict the gripper's opening to command instead of its Δ
-(`gripper_targets`, trainer.gripper_target; ours; none does: measured in the README). The cpu and smoke
+(`gripper_targets`), or the offset to the subtask's last pose, or to the pose `goal_horizon_s` ahead,
+instead of the pose's Δ (`pose_targets`, followed at most `goal_step_m` a step); both trainer.action_target,
+ours; none does: measured in the README. The cpu and smoke
 profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 A profile may train a subtask's networks K times from K seeds and have the robot act on the mean of the
@@ -36,6 +38,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from services.common.errors import ConfigError
+from trainer.action_target import DEFAULT_GOAL_STEP_M, ActionTarget
 from trainer.dataset.arm_mask import ArmMask
 from trainer.dataset.augment import GazeViews, IdleSteps, StateNoise
 from trainer.networks.classifier import ClassifierConfig
@@ -83,8 +86,13 @@ class Profile:
     # (trainer.networks.action_mixture); the others, and every subtask by default, the paper's one action
     action_components: tuple[tuple[str, int], ...] = ()
     # ours: the subtasks whose action nets predict the gripper's next opening instead of its Δ
-    # (trainer.gripper_target); none by default (the paper's Δ)
+    # (trainer.action_target); none by default (the paper's Δ)
     gripper_targets: tuple[str, ...] = ()
+    # ours: the subtasks whose action nets predict the offset to the subtask's last pose instead of the
+    # pose's Δ, which the robot follows at most goal_step_m per step (trainer.action_target); none by default
+    pose_targets: tuple[str, ...] = ()
+    goal_step_m: float = DEFAULT_GOAL_STEP_M
+    goal_horizon_s: float | None = None  # the goal: the pose this far ahead, or at the subtask's end
     # ours: (subtask, K) pairs: that subtask's networks are trained K times on the same data from K seeds,
     # and the robot acts on the mean of the K members' actions (trainer.policy); one set by default
     ensemble: tuple[tuple[str, int], ...] = ()
@@ -110,9 +118,13 @@ class Profile:
         """How many times `subtask`'s networks are trained (an ensemble's members; 1: no ensemble)."""
         return dict(self.ensemble).get(subtask, 1)
 
-    def gripper_mode(self, subtask: str) -> str:
-        """What `subtask`'s action nets predict for the gripper: "target" or "delta"."""
-        return "target" if subtask in self.gripper_targets else "delta"
+    def action_target(self, subtask: str) -> ActionTarget:
+        """What `subtask`'s action nets predict (trainer.action_target)."""
+        return ActionTarget(
+            "target" if subtask in self.gripper_targets else "delta",
+            "goal" if subtask in self.pose_targets else "delta",
+            self.goal_step_m,
+        )
 
     def network_config(self, kind: str, *, with_wrench: bool = False, subtask: str | None = None):
         """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate), for
@@ -230,7 +242,7 @@ PROFILES: dict[str, Profile] = {
         # a 5-component mixture over the action
         action_components=(("Rotate", 5),),
         # GraspCap keeps the paper's gripper Δ: from the hand-over, 50 trials, scored with the grasp's
-        # height check, Δ / opening to command (trainer.gripper_target) on the same split: 8/17 (120
+        # height check, Δ / opening to command (trainer.action_target) on the same split: 8/17 (120
         # demonstrations), 10/10 (120, --seed 1), 22/8 (240): the spread between runs, not the target
         gripper_targets=(),
         # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:

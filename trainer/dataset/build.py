@@ -233,7 +233,8 @@ def build_corpus(
         for subtask, spec in specs.items():
             table = episode_steps(streams[uid], subtask, rate_hz=rate_hz, window=profile.wrench_window,
                                   history=profile.wrench_history, max_age_s=max_age_s,
-                                  arm_mask=profile.arm_mask)  # fmt: skip
+                                  arm_mask=profile.arm_mask,
+                                  goal_horizon_s=profile.goal_horizon_s)  # fmt: skip
             if table is None or not len(table):
                 notes.append(f"{uid}: no {subtask} steps")
                 continue
@@ -256,8 +257,8 @@ def build_corpus(
     for s in subtasks:
         if not len(tables[s]["train"]):
             raise DatasetError(f"{s}: no training steps (episodes: {len(uid_list)}; {'; '.join(notes[-3:])})")
-    gripper = {s: profile.gripper_mode(s) for s in subtasks}
-    fitted = fit_normalization({s: tables[s]["train"] for s in subtasks}, gripper)
+    targets = {s: profile.action_target(s) for s in subtasks}
+    fitted = fit_normalization({s: tables[s]["train"] for s in subtasks}, targets)
     if normalization is not None:  # keep the given stats wherever they cover a fitted one
         kept = {k: v for k, v in normalization.stats.items() if k in fitted.stats}
         normalization = Normalization({**fitted.stats, **kept})
@@ -279,7 +280,7 @@ def build_corpus(
                 phase,
                 known,
                 global_size=profile.global_size,
-                gripper=gripper[s],
+                target=targets[s],
             )
     used = {uid for s in subtasks for uid in sources[s]}
     return Corpus(

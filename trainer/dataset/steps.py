@@ -8,7 +8,10 @@ joint state (the acting arm's calibrated 7-D state), and the F/T window (both ar
 without a sample takes the latest sample before its end), then the last `window` raw samples; both padded
 with the first sample at the episode start. The raw samples show contact (32 ms at 500 Hz); the history
 shows where in a stroke or regrasp the hand is (1.6 s at 16 rows). The target is action7(state(t_k),
-state(t_k + 1/rate_hz)), so a step exists only when its successor instant is still inside the span.
+state(t_k + 1/rate_hz)), so a step exists only when its successor instant is still inside the span; its
+goal is the Δ to the subtask's last state (the joint sample at or before the span's end: for GraspCap,
+the grasp) or to the state a horizon ahead, which a profile's pose_targets train instead
+(trainer.action_target).
 Instants before every stream has a sample, or where a stream's latest sample is older than `max_age_s` (a
 hole in a recovered shard), are left out and counted.
 
@@ -23,6 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from services.kinematics.state import action7
+from trainer.action_target import goal_offsets
 from trainer.dataset.arm_mask import ArmMask
 from trainer.dataset.episode import NO_TRUTH, EpisodeStreams
 from trainer.policy_spec import ARMS
@@ -44,6 +48,7 @@ class StepTable:
     gaze: np.ndarray  # (N, E, 2) float32, normalised
     state7: np.ndarray  # (N, 7) float64, the acting arm
     action7: np.ndarray  # (N, 7) float64, Δ state to the next step
+    goal7: np.ndarray  # (N, 7) float64, Δ state to the subtask's last state (trainer.action_target)
     wrench: np.ndarray  # (N, T, 12) float32
     truth: np.ndarray  # (N,) int8: sim ground-truth phase (1 local, 0 global), NO_TRUTH when absent
     dropped: int = 0  # instants left out (a stream not ready or stale)
@@ -64,6 +69,7 @@ class StepTable:
             gaze=pick(self.gaze),
             state7=pick(self.state7),
             action7=pick(self.action7),
+            goal7=pick(self.goal7),
             wrench=pick(self.wrench),
             truth=pick(self.truth),
         )
@@ -103,10 +109,12 @@ def episode_steps(
     history: int = 0,
     max_age_s: float = 0.5,
     arm_mask: ArmMask | None = None,
+    goal_horizon_s: float | None = None,
 ) -> StepTable | None:
     """The subtask's steps of one episode, or None when the episode has no such span. With an `arm_mask`
     that applies to the subtask, its frames have the arms painted out at the joint sample at or before each
-    frame's capture (trainer.dataset.arm_mask)."""
+    frame's capture (trainer.dataset.arm_mask). A step's goal is the state `goal_horizon_s` later, or at
+    the span's end if that comes first (None: the span's end)."""
     span = ep.spans().get(subtask)
     if span is None:
         return None
@@ -124,6 +132,9 @@ def episode_steps(
     t, j, j_next, f, g, w = (a[ok] for a in (t, j, j_next, f, g, w))
     arm = ARM_INDEX[ARMS[subtask]]
     state = ep.state7[j, arm]
+    goal_t = (
+        np.full_like(t, end) if goal_horizon_s is None else np.minimum(t + round(goal_horizon_s * 1e9), end)
+    )
     used, frame_index = np.unique(f, return_inverse=True)
     frames = ep.frames[used]
     if arm_mask is not None and arm_mask.applies_to(subtask) and len(used):
@@ -147,6 +158,7 @@ def episode_steps(
         gaze=ep.gaze[g].astype(np.float32),
         state7=state,
         action7=action7(state, ep.state7[j_next, arm]) if n else np.zeros((0, 7)),
+        goal7=goal_offsets(state, ep.state7[_latest(ep.joints_t_ns, goal_t), arm]) if n else np.zeros((0, 7)),
         wrench=wrench,
         truth=ep.local_truth[j] if n else np.zeros(0, dtype=np.int8),
         dropped=int(n_grid - n),
@@ -168,6 +180,7 @@ def concat(tables: list[StepTable], subtask: str, view_size: int, window: int) -
             gaze=np.zeros((0, 2, 2), np.float32),
             state7=np.zeros((0, 7)),
             action7=np.zeros((0, 7)),
+            goal7=np.zeros((0, 7)),
             wrench=np.zeros((0, window, 12), np.float32),
             truth=np.zeros(0, np.int8),
         )
@@ -191,6 +204,7 @@ def concat(tables: list[StepTable], subtask: str, view_size: int, window: int) -
         gaze=cat([tb.gaze for tb in tables]),
         state7=cat([tb.state7 for tb in tables]),
         action7=cat([tb.action7 for tb in tables]),
+        goal7=cat([tb.goal7 for tb in tables]),
         wrench=cat([tb.wrench for tb in tables]),
         truth=cat([tb.truth for tb in tables]),
         dropped=sum(tb.dropped for tb in tables),

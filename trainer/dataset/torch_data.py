@@ -15,9 +15,9 @@ from torch.utils.data import Dataset
 
 from services.kinematics.state import encode10
 from trainer import batch as K
+from trainer.action_target import ActionTarget, goal_offsets
 from trainer.dataset.augment import GazeViews, StateNoise
 from trainer.dataset.steps import StepTable
-from trainer.gripper_target import network_target
 from trainer.networks.foveation import foveate, global_from_view
 from trainer.normalization import Normalization
 
@@ -44,17 +44,19 @@ def resolve_stat(normalization: Normalization, subtask: str, key: str) -> str:
 STATE_MIN_STD = np.array([0.01] * 3 + [0.1] * 6 + [0.005])
 
 
-def fit_normalization(tables: dict[str, StepTable], gripper: dict[str, str] | None = None) -> Normalization:
-    """Per-subtask stats of state (encode10), action (what the nets learn: `gripper` mode per subtask,
-    trainer.gripper_target; "delta" by default) and wrench, from (training) tables."""
+def fit_normalization(
+    tables: dict[str, StepTable], targets: dict[str, ActionTarget] | None = None
+) -> Normalization:
+    """Per-subtask stats of state (encode10), action (what the nets learn: `targets` per subtask,
+    trainer.action_target; the paper's Δ by default) and wrench, from (training) tables."""
     arrays, floors = {}, {}
     for subtask, table in tables.items():
         if not len(table):
             continue
         arrays[stat_name(subtask, K.STATE)] = encode10(table.state7)
         floors[stat_name(subtask, K.STATE)] = STATE_MIN_STD
-        mode = (gripper or {}).get(subtask, "delta")
-        arrays[stat_name(subtask, K.ACTION)] = network_target(table.state7, table.action7, mode)
+        target = (targets or {}).get(subtask, ActionTarget())
+        arrays[stat_name(subtask, K.ACTION)] = target.network_target(table.state7, table.action7, table.goal7)
         arrays[stat_name(subtask, K.WRENCH)] = table.wrench.reshape(-1, table.wrench.shape[-1])
     return Normalization.fit(arrays, floors)
 
@@ -62,7 +64,7 @@ def fit_normalization(tables: dict[str, StepTable], gripper: dict[str, str] | No
 class StepDataset(Dataset):
     """One subtask's steps; `phase` is (N,) float32 (1 local, 0 global), `phase_known` (N,) bool;
     `global_size` the global views' side (the table's view size when None; else a divisor of it);
-    `gripper` what the action target holds for the gripper (trainer.gripper_target)."""
+    `target` what the action nets learn (trainer.action_target)."""
 
     def __init__(
         self,
@@ -73,11 +75,11 @@ class StepDataset(Dataset):
         phase_known: np.ndarray | None = None,
         *,
         global_size: int | None = None,
-        gripper: str = "delta",
+        target: ActionTarget | None = None,
     ) -> None:
         n = len(table)
         self.table = table
-        self.gripper = gripper
+        self.target = target or ActionTarget()
         self.subtask = table.subtask
         self.normalization = normalization
         self.fovea_size = fovea_size
@@ -96,7 +98,11 @@ class StepDataset(Dataset):
             )
 
         self.state = norm(K.STATE, encode10(table.state7) if n else np.zeros((0, K.STATE_DIM)))
-        target = network_target(table.state7, table.action7, gripper) if n else np.zeros((0, K.ACTION_DIM))
+        target = (
+            self.target.network_target(table.state7, table.action7, table.goal7)
+            if n
+            else np.zeros((0, K.ACTION_DIM))
+        )
         self.action = norm(K.ACTION, target)
         self.wrench = norm(K.WRENCH, table.wrench)
         ph = np.zeros(n, np.float32) if phase is None else np.asarray(phase, np.float32)
@@ -136,7 +142,7 @@ class StepDataset(Dataset):
             self.phase.numpy(),
             self.phase_known.numpy(),
             global_size=self.global_size,
-            gripper=self.gripper,
+            target=self.target,
         )
 
     def __len__(self) -> int:
@@ -164,13 +170,14 @@ class StepDataset(Dataset):
 
     def zero_motion_loss(self, indices: torch.Tensor | None = None) -> float:
         """The ℓ2 loss (mean over steps and the 7 action dims, normalised units, as the action nets'
-        loss) of predicting "no motion" (a raw Δ state of 0; a gripper target: the opening held) for
-        these steps."""
+        loss) of predicting "no motion" (a raw Δ state of 0; a gripper target: the opening held; a goal:
+        here) for these steps."""
         a = self.action if indices is None else self.action[indices]
         if not len(a):
             return float("nan")
         rows = np.arange(len(self)) if indices is None else np.asarray(indices, dtype=np.int64)
-        still = network_target(self.table.state7[rows], np.zeros((len(rows), K.ACTION_DIM)), self.gripper)
+        zeros = np.zeros((len(rows), K.ACTION_DIM))
+        still = self.target.network_target(self.table.state7[rows], zeros, zeros)
         zero = self.normalization.normalize(
             resolve_stat(self.normalization, self.subtask, K.ACTION), torch.from_numpy(still)
         ).to(torch.float32)
@@ -209,10 +216,11 @@ class NoisyStates(Dataset):
     def _perturbed(self, batch: dict[str, torch.Tensor], rows) -> dict[str, torch.Tensor]:
         table, norm = self.base.table, self.base.normalization
         state7, action7 = self.noise.perturb(table.state7[rows], table.action7[rows], self.sigma7, self.rng)
+        goal7 = goal_offsets(state7, table.state7[rows] + table.goal7[rows])  # the same goal, from there
         batch[K.STATE] = norm.normalize(self._state_stat, torch.from_numpy(encode10(state7))).to(
             torch.float32
         )
-        target = network_target(state7, action7, self.base.gripper)  # the gripper's: the same opening
+        target = self.base.target.network_target(state7, action7, goal7)  # the gripper's: the same opening
         batch[K.ACTION] = norm.normalize(self._action_stat, torch.from_numpy(target)).to(torch.float32)
         return batch
 
