@@ -10,8 +10,8 @@ the last shard is durable.
 Baseline: the shard files it produced, read into memory first, written again with plain 1 MiB `write`s
 + fsync + close, one file per shard, into the same directory. The rate is shard bytes per second; runs
 alternate so both see the same load. CPU is measured per thread (the writing thread, the shard I/O
-threads, the commit threads); the profile runs with the chunk work and the finish inline on the
-writing thread, so one cProfile sees all of it.
+threads, the commit threads). The same writer also runs with every stage on the writing thread, for
+context (how much its threads buy); the profile runs that way too, so one cProfile sees all of it.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import contextlib
 import cProfile
 import os
 import pstats
+import statistics
 import threading
 import time
 import uuid
@@ -159,6 +160,7 @@ def main() -> None:
     payload = _payload_bytes(episodes)
     root = args.work / "disk"
     mcap_t, plain_t, shard_bytes, writer_cpu, io_cpu, commit_cpu = [], [], 0, [], [], []
+    one_t, one_cpu = [], []  # the same writer with every stage on the writing thread
     _io_cpu_s()  # starts the I/O threads outside the timing
     for r in range(reps):
         c0, io0, p0 = time.thread_time(), _io_cpu_s(), time.process_time()
@@ -170,6 +172,13 @@ def main() -> None:
         shard_bytes = sum(len(b) for b in blobs)
         mcap_t.append(dt)
         plain_t.append(write_plain(root / f"plain{r}", blobs))
+        for p in paths:
+            p.unlink()
+        with _inline_io():
+            c0 = time.process_time()
+            dt, paths = write_mcap(root / f"one{r}", episodes, chunk, commit_threads=0)
+            one_t.append(dt)
+            one_cpu.append(time.process_time() - c0)
         for p in paths:
             p.unlink()
     prof = cProfile.Profile()
@@ -184,6 +193,17 @@ def main() -> None:
             "MB/s",
             "plain write + fsync",
             0.80,
+        )
+    )
+    one_vs_threads = statistics.median(m / o for m, o in zip(mcap_t, one_t, strict=True))  # rate ratio
+    report.add(
+        Row(
+            "the same writer with every stage on one thread (context)",
+            shard_bytes / sorted(one_t)[reps // 2] / 1e6,
+            "MB/s",
+            shard_bytes / sorted(mcap_t)[reps // 2] / 1e6,
+            "its threads",
+            one_vs_threads,
         )
     )
     report.add(Row("payload rate through the writer", payload / mcap_s / 1e6, "MB/s of received bytes"))
@@ -232,6 +252,14 @@ def main() -> None:
         f"threads {c_cpu:.3f} s (the last chunks of each shard, its summary, fsync) = "
         f"{(w_cpu + i_cpu + c_cpu) / mcap_s:.0%} of one core over the {mcap_s:.3f} s run; the plain write "
         "copies into the page cache and waits for the device."
+    )
+    one_s, one_c = sorted(one_t)[reps // 2], sorted(one_cpu)[reps // 2]
+    report.note(
+        f"With every stage on the writing thread (no I/O or commit threads) the same shards took "
+        f"{one_s:.3f} s for {one_c:.3f} s of CPU, against {mcap_s:.3f} s for {w_cpu + i_cpu + c_cpu:.3f} s "
+        "threaded: the threads overlap C work (CRC32, zstd, SHA-256, writes, fsync) that releases the GIL, "
+        "but each has to take the GIL back after every such call, so the Python of every stage (the framing "
+        "per message on the writing thread, the joins and the index records per chunk) runs one at a time."
     )
     if mcap_s > plain_s / 0.80:
         python_share = sum(
