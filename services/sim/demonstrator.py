@@ -5,7 +5,8 @@ the cap through the left F/T sensor:
 
 - GraspBottle (right hand): a curved approach towards the bottle's side, a stop short of it with a small
   aiming error, a correction, the push in, a firm squeeze.
-- GraspCap (left hand): over the cap from above, a stop 3 cm above it with a small error, a correction,
+- GraspCap (left hand): the fingers opened to the cap's width plus 1 cm (or fully: `cap_open_wide`),
+  over the cap from above, a stop 3 cm above it with a small error, a correction,
   the descent, which drifts sideways (`cap_drift_m`) until a stop just above the cap
   (`cap_check_height_m`), a last look and line-up, the rest of the descent with a few millimetres of
   clearance per finger, a light squeeze. The drift gives the recordings states beside the cap at its
@@ -46,6 +47,9 @@ class DemoConfig:
     # GraspCap: the fingers stay as open as for the approach down to the grasp, so they close only there
     # (False: they pre-close to the descent's width 3 cm above the cap, a closing a policy learns to copy)
     cap_open_until_grasp: bool = False
+    # GraspCap: the fingers open fully for the approach (with cap_open_until_grasp, down to the grasp), as
+    # a person reaching for something small opens the hand wide; False: the cap's width plus 1 cm
+    cap_open_wide: bool = False
     bottle_approach_deg: float = 35.0  # right hand's approach azimuth (world), ± jitter below
     bottle_approach_jitter_deg: float = 8.0
     bottle_squeeze_n: float = 20.0
@@ -249,7 +253,8 @@ class Demonstrator:
         aimed[:3, 3] += self.rng.normal(0.0, cfg.aim_error_m, 3) * (1, 1, 0.3)
         clearance = self.rng.uniform(*cfg.cap_clearance_m)
         start = self.cmd.world_from_tip[arm][:3, 3]
-        yield from self._grip(arm, 2 * (spec.cap_radius_m + clearance) + 0.01, self._seconds(0.2))
+        approach = GRIPPER_OPEN_MAX_M if cfg.cap_open_wide else 2 * (spec.cap_radius_m + clearance) + 0.01
+        yield from self._grip(arm, approach, self._seconds(0.2))
         yield from self._move(arm, aimed, self._seconds(1.4), self._bulge(aimed[:3, 3] - start, -axis))
         if not cfg.cap_open_until_grasp:  # pre-close to the descent's width, 3 cm above the cap
             yield from self._grip(arm, 2 * (spec.cap_radius_m + clearance), self._seconds(0.2))

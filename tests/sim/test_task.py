@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
+from services.kinematics.tool import GRIPPER_OPEN_MAX_M
 from services.sim.demonstrator import DemoConfig
 from services.sim.detectors import TaskMonitor
 from services.sim.recording import record
@@ -152,13 +155,13 @@ def test_the_cap_descent_drifts_beside_the_cap_and_is_lined_up_before_the_grasp(
 SEED_DRIFT = 4
 
 
-def _cap_closings_mm(config: DemoConfig, seed: int) -> tuple[list[float], dict]:
-    """Heights (mm above the cap's centre, along its axis) of the left tip at each encoder tick of GraspCap
-    below 45 mm where the left gripper's command closed by more than 0.2 mm (higher up, on the way over
-    the cap, it closes from its home opening to the approach's), and the episode's outcome."""
+def _left_gripper_ticks(config: DemoConfig, seed: int) -> tuple[list[tuple[bool, float | None, float]], dict]:
+    """Every left encoder tick of an episode as (in GraspCap, the left tip's height in mm above the cap's
+    centre along its axis (None before the first truth sample), the gripper's opening in m), and the
+    episode's outcome."""
     from services.sim.samples import JointSample, PedalEvent, TruthSample
 
-    heights, height, last, in_grasp_cap, outcome = [], None, None, False, None
+    ticks, height, in_grasp_cap, outcome = [], None, False, None
     with SimRig(RigConfig(render=False, demo=config)) as rig:
         w = rig.world
         for sample in rig.episode(seed):
@@ -168,12 +171,22 @@ def _cap_closings_mm(config: DemoConfig, seed: int) -> tuple[list[float], dict]:
                 d = sample.world_from_tip_mocap["left"][:3, 3] - w.world_cap_centre_m()
                 height = 1e3 * float(d @ w.world_from_bottle()[:3, 2])
             elif isinstance(sample, JointSample) and sample.arm == "left":
-                closing = last is not None and sample.gripper_m < last - 0.0002
-                if in_grasp_cap and closing and height < 45.0:
-                    heights.append(height)
-                last = sample.gripper_m
+                ticks.append((in_grasp_cap, height, sample.gripper_m))
             elif isinstance(sample, EpisodeEnd):
                 outcome = sample.outcome
+    return ticks, outcome
+
+
+def _cap_closings_mm(config: DemoConfig, seed: int) -> tuple[list[float], dict]:
+    """Heights (mm above the cap's centre, along its axis) of the left tip at each encoder tick of GraspCap
+    below 45 mm where the left gripper's command closed by more than 0.2 mm (higher up, on the way over
+    the cap, it closes from its home opening to the approach's), and the episode's outcome."""
+    ticks, outcome = _left_gripper_ticks(config, seed)
+    heights = [
+        height
+        for (_, _, last), (in_grasp_cap, height, opening) in itertools.pairwise(ticks)
+        if in_grasp_cap and opening < last - 0.0002 and height < 45.0
+    ]
     return heights, outcome
 
 
@@ -186,3 +199,23 @@ def test_with_the_fingers_open_until_the_grasp_the_cap_descent_closes_them_only_
     pre_closed, outcome = _cap_closings_mm(DemoConfig(cap_open_until_grasp=False), SEED_DRIFT)
     assert outcome.cumulative()["GraspCap"], outcome.reason
     assert max(pre_closed) > 20.0
+
+
+def _cap_descent_openings_mm(config: DemoConfig, seed: int) -> tuple[list[float], dict]:
+    """The left gripper's opening (mm) at each encoder tick of GraspCap with the left tip between 5 and 30 mm
+    above the cap's centre (along its axis), and the episode's outcome."""
+    ticks, outcome = _left_gripper_ticks(config, seed)
+    return [
+        1e3 * g for in_grasp_cap, h, g in ticks if in_grasp_cap and h is not None and 5.0 < h < 30.0
+    ], outcome
+
+
+def test_with_a_wide_open_hand_the_fingers_come_down_on_the_cap_fully_open_and_still_grasp_it() -> None:
+    wide, outcome = _cap_descent_openings_mm(
+        DemoConfig(cap_open_until_grasp=True, cap_open_wide=True), SEED_DRIFT
+    )
+    assert outcome.cumulative()["Rotate"], outcome.reason
+    assert wide and min(wide) > 1e3 * GRIPPER_OPEN_MAX_M - 1.0
+    narrow, outcome = _cap_descent_openings_mm(DemoConfig(cap_open_until_grasp=True), SEED_DRIFT)
+    assert outcome.cumulative()["Rotate"], outcome.reason
+    assert narrow and max(narrow) < 60.0  # the cap's width (30 mm) plus the clearance and 1 cm
