@@ -50,6 +50,7 @@ class ActionTarget:
     gripper: str = "delta"
     pose: str = "delta"
     goal_step_m: float = DEFAULT_GOAL_STEP_M  # "goal": the most the tip moves towards it in one step
+    goal_horizon_s: float | None = None  # "goal": the pose this far ahead, or the subtask's last (None)
 
     def __post_init__(self) -> None:
         if self.gripper not in GRIPPER_MODES:
@@ -58,11 +59,13 @@ class ActionTarget:
             raise ValueError(f"unknown pose mode {self.pose!r}; known: {', '.join(POSE_MODES)}")
         if not self.goal_step_m > 0:
             raise ValueError(f"the goal step must be positive, got {self.goal_step_m} m")
+        if self.goal_horizon_s is not None and not self.goal_horizon_s > 0:
+            raise ValueError(f"the goal horizon must be positive, got {self.goal_horizon_s} s")
 
     @property
-    def learnt(self) -> tuple[str, str]:
+    def learnt(self) -> tuple[str, str, float | None]:
         """What the nets learn (the goal step is the robot's speed, not something learnt)."""
-        return self.gripper, self.pose
+        return self.gripper, self.pose, self.goal_horizon_s if self.pose == "goal" else None
 
     def network_target(self, state7: np.ndarray, delta7: np.ndarray, goal7: np.ndarray | None) -> np.ndarray:
         """(..., 7) raw state, Δ to the next step and offset to the subtask's last pose (needed for "goal")
@@ -88,7 +91,12 @@ class ActionTarget:
 
     def config(self) -> dict[str, Any]:
         """What a policy version records of it (trainer.policy)."""
-        return {"gripper": self.gripper, "pose": self.pose, "goal_step_m": self.goal_step_m}
+        return {
+            "gripper": self.gripper,
+            "pose": self.pose,
+            "goal_step_m": self.goal_step_m,
+            "goal_horizon_s": self.goal_horizon_s,
+        }
 
     @classmethod
     def from_config(cls, spec: dict[str, Any]) -> ActionTarget:
@@ -97,6 +105,7 @@ class ActionTarget:
             spec.get("gripper", "delta"),
             spec.get("pose", "delta"),
             spec.get("goal_step_m", DEFAULT_GOAL_STEP_M),
+            spec.get("goal_horizon_s"),
         )
 
 

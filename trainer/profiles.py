@@ -124,6 +124,7 @@ class Profile:
             "target" if subtask in self.gripper_targets else "delta",
             "goal" if subtask in self.pose_targets else "delta",
             self.goal_step_m,
+            self.goal_horizon_s,
         )
 
     def network_config(self, kind: str, *, with_wrench: bool = False, subtask: str | None = None):

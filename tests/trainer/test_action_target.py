@@ -155,6 +155,8 @@ def test_the_robot_follows_a_goal_at_most_one_goal_step_at_a_time() -> None:
     assert np.allclose(goal_offsets(np.zeros((2, 7)), far), np.stack([far, far]))
     with pytest.raises(ValueError, match="goal step must be positive"):
         ActionTarget(pose="goal", goal_step_m=0.0)
+    with pytest.raises(ValueError, match="goal horizon must be positive"):
+        ActionTarget(pose="goal", goal_horizon_s=0.0)
 
 
 def test_a_version_with_goal_targets_records_them_and_steps_at_most_its_goal_step(tmp_path: Path) -> None:
@@ -179,6 +181,9 @@ def test_a_version_with_goal_targets_records_them_and_steps_at_most_its_goal_ste
     assert sorted(changed.skipped) == ["GraspCap.global", "GraspCap.local"]
     faster = load_parent(home, "bottle-cap", "latest", dataclasses.replace(GOAL, goal_step_m=0.03), specs)
     assert not faster.skipped  # the goal step is the robot's speed: nothing to learn again
+    assert mv.config["subtasks"]["GraspCap"]["goal_horizon_s"] is None  # the subtask's end
+    ahead = load_parent(home, "bottle-cap", "latest", dataclasses.replace(GOAL, goal_horizon_s=1.0), specs)
+    assert sorted(ahead.skipped) == ["GraspCap.global", "GraspCap.local"]  # another goal: learnt afresh
 
 
 def test_a_goal_horizon_takes_the_pose_that_far_ahead_and_the_subtasks_end_at_most() -> None:

@@ -228,13 +228,14 @@ def build_corpus(
     known_flags: dict[str, dict[str, list[np.ndarray]]] = {s: {"train": [], "val": []} for s in subtasks}
     sources: dict[str, dict[str, str]] = {s: {} for s in subtasks}
     val_set = set(val_uids)
+    targets = {s: profile.action_target(s) for s in subtasks}  # what each subtask's action nets learn
     for uid in uid_list:
         split = "val" if uid in val_set else "train"
         for subtask, spec in specs.items():
             table = episode_steps(streams[uid], subtask, rate_hz=rate_hz, window=profile.wrench_window,
                                   history=profile.wrench_history, max_age_s=max_age_s,
                                   arm_mask=profile.arm_mask,
-                                  goal_horizon_s=profile.goal_horizon_s)  # fmt: skip
+                                  goal_horizon_s=targets[subtask].goal_horizon_s)  # fmt: skip
             if table is None or not len(table):
                 notes.append(f"{uid}: no {subtask} steps")
                 continue
@@ -257,7 +258,6 @@ def build_corpus(
     for s in subtasks:
         if not len(tables[s]["train"]):
             raise DatasetError(f"{s}: no training steps (episodes: {len(uid_list)}; {'; '.join(notes[-3:])})")
-    targets = {s: profile.action_target(s) for s in subtasks}
     fitted = fit_normalization({s: tables[s]["train"] for s in subtasks}, targets)
     if normalization is not None:  # keep the given stats wherever they cover a fitted one
         kept = {k: v for k, v in normalization.stats.items() if k in fitted.stats}
