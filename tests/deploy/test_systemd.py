@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -159,6 +160,24 @@ def test_beside_the_timer_a_unit_serves_the_registry_with_the_same_config() -> N
     assert values(unit, "Install", "WantedBy") == ["multi-user.target"]
 
 
+@pytest.mark.parametrize("name", ["m2r-master@.service", "m2r-robot.service"])
+def test_units_driving_hardware_may_open_its_serial_ports_and_camera(name: str) -> None:
+    """A station's encoders and F/T sensors, the UR5 cell's gripper board and F/T sensors are serial
+    ports, both stereo cameras UVC devices (the same drivers): DevicePolicy=closed must allow them."""
+    unit = parse(REPO / "deploy" / "systemd" / name)
+    assert values(unit, "Service", "DevicePolicy") == ["closed"]
+    allowed = {v.split()[0] for v in values(unit, "Service", "DeviceAllow")}
+    assert {"char-ttyUSB", "char-ttyACM", "char-video4linux"} <= allowed, name
+    groups = {g for v in values(unit, "Service", "SupplementaryGroups") for g in v.split()}
+    assert {"dialout", "video"} <= groups, name
+
+
+def test_the_robot_unit_runs_the_ur5_backend() -> None:
+    """What the device check above is for: the deployed robot config drives the real cell."""
+    config = tomllib.loads((REPO / "deploy" / "config" / "robot.toml").read_text())
+    assert config["robot"]["backend"] == "ur5"
+
+
 def parses(args: list[str]) -> bool:
     """Whether the real `m2r` parser accepts `args` (argparse exits on an unknown flag or a bad value)."""
     try:
@@ -178,17 +197,11 @@ def test_exec_start_is_an_m2r_command_its_help_accepts(path: Path) -> None:
     command, flags = args[0], [a for a in args[1:] if a.startswith("--")]
     assert "--config" in flags and args[args.index("--config") + 1].startswith("/etc/m2r/")
     assert command in {c.name for c in COMMANDS}, f"{path.name}: m2r has no subcommand {command!r}"
-    pending = command == "trainer" and not built("trainer")
-    if pending:
-        # `--once` comes with the retraining service (issue 5); until then check the rest of the line.
-        args = [a for a in args if a != "--once"]
+    assert built(command), f"{path.name}: m2r {command} is not built"
     assert parses(args), f"{path.name}: `m2r {' '.join(args)}` does not parse"
     shown = subprocess.run(
         m2r_command(command, "--help"), capture_output=True, text=True, cwd=REPO, timeout=60
     )
     assert shown.returncode == 0
     for flag in flags:
-        if not (pending and flag == "--once"):
-            assert flag in shown.stdout, f"`m2r {command} --help` does not list {flag}"
-    if pending:
-        pytest.xfail("m2r trainer is not built yet (issue 5): --once lands with it")
+        assert flag in shown.stdout, f"`m2r {command} --help` does not list {flag}"
