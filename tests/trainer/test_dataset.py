@@ -237,6 +237,32 @@ def test_aborted_episodes_are_left_out_and_a_changed_shard_is_refused_and_named(
         build_corpus(home, SMOKE, ("GraspBottle",), use_cache=False)
 
 
+def test_a_record_that_does_not_decode_leaves_its_episode_out_not_the_run(
+    recorded_home: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The ingest checks a data message's header only, so a shard whose hash is right can still hold a
+    record whose body does not parse: its episode is left out and named like an unreadable shard."""
+    from services.ingest import shard_reader
+
+    home = copy_home(recorded_home, tmp_path / "home")
+    records = episodes_of(home)
+    bad = records[0]
+    real = shard_reader.read_shard
+
+    def read_with_a_damaged_joints_record(path: Path):
+        contents = real(path)
+        if path == home / bad.path:
+            seq, _ = contents.messages["joints"][3]
+            contents.messages["joints"][3] = (seq, b"\xff" * 40)  # not a protobuf message
+        return contents
+
+    monkeypatch.setattr(shard_reader, "read_shard", read_with_a_damaged_joints_record)
+    corpus = build_corpus(home, SMOKE, ("GraspBottle",), use_cache=False)
+    assert list(corpus.unreadable) == [bad.episode_uid]
+    assert "a joints record does not decode" in corpus.unreadable[bad.episode_uid]
+    assert len(corpus.episodes) == len(records) - 1
+
+
 def test_the_split_is_by_episode_seeded_and_stable_as_episodes_arrive() -> None:
     uids = [f"{i:032x}" for i in range(200)]
     train, val = split_episodes(uids, 0.1, seed=0)

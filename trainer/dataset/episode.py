@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from m2r.v1 import events_pb2
 from services.common import wire
-from services.common.errors import M2RError
+from services.common.errors import M2RError, WireError
 from services.common.pose_msg import matrix_from_pose_msg
 from services.kinematics.errors import KinematicsInputError
 from services.kinematics.state import state7_from_tip
@@ -132,7 +132,10 @@ def read_episode(path: Path, episode_uid: str, sha256: str, view_size: int) -> E
 
     def decoded(stream: str):
         kind = wire.STREAM_MESSAGES[stream]
-        return [wire.decode(kind, payload) for _, payload in msgs[stream]]
+        try:
+            return [wire.decode(kind, payload) for _, payload in msgs[stream]]
+        except WireError as e:  # a damaged record leaves its episode out (load_streams), not the run
+            raise DatasetError(f"{path}: a {stream} record does not decode: {e}") from None
 
     joints = decoded("joints")
     j_t = np.array([m.header.capture_mono_ns for m in joints], dtype=np.int64)
