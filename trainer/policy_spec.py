@@ -34,7 +34,10 @@ ROLE_KINDS: dict[str, str] = {
     "force": "force_net",
     "no_gaze": "no_gaze",
 }
-STATE_READERS = frozenset({"global", "no_gaze"})  # the roles whose networks take the robot state as input
+# The roles whose networks take the robot's whole state as input, and so train on the state-noise steps
+# (trainer.dataset.augment.StateNoise). The force net reads only the state's gripper slot (with
+# Profile.force_gripper) and trains on the recorded steps only.
+STATE_READERS = frozenset({"global", "no_gaze"})
 Route = Literal["global", "dual", "force", "no_gaze"]
 StepSubset = Literal["all", "global", "local"]
 ARMS: dict[str, str] = {"GraspBottle": "right", "GraspCap": "left", "Rotate": "left"}

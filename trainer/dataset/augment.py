@@ -119,8 +119,8 @@ class GazeViews:
     error; the painted rectangles make the hands an unreliable cue. GraspBottle's MDN, whose target (the
     bottle's grasp point) no robot arm comes near before the grasp, was within 1-10 px in the twin without
     them and 15-32 px with them (the rectangles hide much of its target): it trains on plain views.
-    Rotate's MDN looks at the same cap with the same robot hand on it and gets them too (not measured on
-    its own: no Rotate trial has succeeded yet)."""
+    Rotate's MDN looks at the same cap with the same robot hand on it and gets them too (chosen before
+    any Rotate trial succeeded, and not measured on its own since)."""
 
     fraction: float = 1.0
     rects: int = 6
