@@ -163,7 +163,7 @@ class Catalog:
                 self._init_version()
             self._check_version()
         except sqlite3.Error as e:
-            raise CatalogError(f"cannot open the catalog {path}: {e}") from None
+            raise CatalogError(_db_error(f"cannot open the catalog {path}", e)) from None
 
     @classmethod
     def open_readonly(cls, home: Path) -> Catalog:
@@ -258,16 +258,23 @@ class Catalog:
 
     def known_episodes(self) -> dict[str, tuple[str, str, str]]:
         """uid → (station, status, sha256) of every catalogued episode (the ingest keeps this in memory)."""
-        rows = self._db.execute("SELECT episode_uid, station, status, sha256 FROM episodes").fetchall()
+        try:
+            rows = self._db.execute("SELECT episode_uid, station, status, sha256 FROM episodes").fetchall()
+        except sqlite3.Error as e:
+            raise CatalogError(_db_error(f"cannot read the catalog {self.path}", e)) from None
         return {uid: (station, status, sha) for uid, station, status, sha in rows}
 
     def totals_by_station(self) -> dict[str, dict[str, int]]:
         """station → {status: episodes, "messages": n, "lost": n, "bytes": n} (for dashboards)."""
+        try:
+            rows = self._db.execute(
+                "SELECT station, status, COUNT(*), SUM(messages), SUM(lost), SUM(bytes) FROM episodes "
+                "GROUP BY station, status"
+            ).fetchall()
+        except sqlite3.Error as e:
+            raise CatalogError(_db_error(f"cannot read the catalog {self.path}", e)) from None
         out: dict[str, dict[str, int]] = {}
-        for station, status, n, messages, lost, size in self._db.execute(
-            "SELECT station, status, COUNT(*), SUM(messages), SUM(lost), SUM(bytes) FROM episodes "
-            "GROUP BY station, status"
-        ):
+        for station, status, n, messages, lost, size in rows:
             totals = out.setdefault(station, {"messages": 0, "lost": 0, "bytes": 0})
             totals[status] = n
             totals["messages"] += messages or 0
@@ -295,7 +302,19 @@ class Catalog:
                     r.streams = dict(sorted(r.streams.items(), key=lambda kv: order_of.get(kv[0], 99)))
             return records
         except sqlite3.Error as e:
-            raise CatalogError(f"cannot read the catalog {self.path}: {e}") from None
+            raise CatalogError(_db_error(f"cannot read the catalog {self.path}", e)) from None
+
+
+def _db_error(what: str, e: sqlite3.Error) -> str:
+    """`what` failed with `e`; for a damaged file, also how to get a catalog back."""
+    if getattr(e, "sqlite_errorname", "") not in ("SQLITE_CORRUPT", "SQLITE_NOTADB"):
+        return f"{what}: {e}"
+    # Every finished shard carries its own row (record_to_metadata): the ingest re-adds missing ones.
+    return (
+        f"{what}: {e}: the file is damaged; restore it from a backup, or stop the ingest, move it aside "
+        "with its -wal and -shm files and start the ingest again, which rebuilds the catalog from the "
+        "shards' own metadata"
+    )
 
 
 def _row_values(r: EpisodeRecord) -> tuple:

@@ -162,8 +162,12 @@ class IngestService:
             self._thread = threading.Thread(target=self._writer, name="m2r-ingest-writer", daemon=True)
             self._thread.start()
             self._started.wait()
-            if self._thread_error is not None:
-                raise M2RError(f"the ingest could not start: {self._thread_error}") from self._thread_error
+            error = self._thread_error
+            if error is not None:
+                # An error of ours names what to fix; anything else is a bug: its type helps (the log has
+                # the traceback).
+                what = error if isinstance(error, M2RError | OSError) else repr(error)
+                raise M2RError(f"the ingest could not start: {what}") from error
             self._subscribe()
         except BaseException:
             self.stop()
@@ -225,16 +229,22 @@ class IngestService:
         ingestor = self._ingestor
         try:
             ingestor.start()
-        except (M2RError, OSError) as e:
+            # Only this thread is raised: the commit and shard I/O threads, started before, keep the
+            # process's priority (a thread inherits its creator's nice).
+            start_io_threads()
+            nice = self.settings.writer_nice
+            self.writer_nice = set_thread_nice(nice, asked=nice != IngestSettings().writer_nice)
+        except BaseException as e:  # whatever it is, start() must hear of it: it waits for _started
+            if not isinstance(e, M2RError | OSError):
+                log.exception("the writer thread failed to start")
             self._thread_error = e
-            ingestor.shutdown()
-            self._started.set()
+            try:
+                ingestor.shutdown()
+            except Exception:
+                log.exception("shutting the ingestor down after a failed start")
+            finally:
+                self._started.set()
             return
-        # Only this thread is raised: the commit and shard I/O threads, started before, keep the process's
-        # priority (a thread inherits its creator's nice).
-        start_io_threads()
-        nice = self.settings.writer_nice
-        self.writer_nice = set_thread_nice(nice, asked=nice != IngestSettings().writer_nice)
         self._started.set()
         next_tick = next_status = last_sample_s = 0.0
         try:
