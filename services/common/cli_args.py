@@ -11,15 +11,27 @@ from typing import TypeVar
 T = TypeVar("T")
 
 
-def add_service_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, metavar="FILE", help="TOML config file (see deploy/)")
+def add_service_arguments(
+    parser: argparse.ArgumentParser,
+    *,
+    config_help: str | None = None,
+    connect_help: str | None = None,
+    fleet_help: str | None = None,
+) -> None:
+    """--config, --connect and --fleet; the helps for a command whose flags mean more than a client's."""
+    parser.add_argument(
+        "--config", type=Path, metavar="FILE", help=config_help or "TOML config file (see deploy/)"
+    )
     parser.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; replaces [zenoh] connect)",
+        help=connect_help
+        or "Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; replaces [zenoh] connect)",
     )
-    parser.add_argument("--fleet", help="fleet name, the second chunk of every key (default: from config)")
+    parser.add_argument(
+        "--fleet", help=fleet_help or "fleet name, the second chunk of every key (default: from config)"
+    )
 
 
 def load_service_config(args: argparse.Namespace, section: str, cls: type[T]):

@@ -56,9 +56,10 @@ def open_session(settings: ZenohSettings, *, listen: list[str] | None = None) ->
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as e:
+        listened = settings.listen if listen is None else listen  # what zenoh_config used
         raise SessionError(
             f"cannot open a Zenoh {settings.mode} session (connect={settings.connect}, "
-            f"listen={settings.listen}): {e}; set RUST_LOG=warn for the transport's reason"
+            f"listen={listened}): {e}; set RUST_LOG=warn for the transport's reason"
         ) from None
 
 

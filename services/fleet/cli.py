@@ -8,7 +8,15 @@ from services.common.cli_args import add_service_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_service_arguments(parser)
+    # Every service here is a client of the fleet's own router at --port: the flags mean that.
+    add_service_arguments(
+        parser,
+        config_help="TOML config file (see deploy/), validated whole and given to every service, each "
+        "reading its own section; 127.0.0.1 at --port replaces [router] listen and [zenoh] connect",
+        connect_help="another router for the fleet's router to mesh with (repeatable; replaces [router] "
+        "connect)",
+        fleet_help="fleet name, the second chunk of every key (default: from --config, else local)",
+    )
     parser.add_argument("--masters", type=int, default=3, help="simulated master stations (default 3)")
     parser.add_argument(
         "--episodes", type=int, metavar="N", help="episodes per master (default: until Ctrl-C)"
@@ -41,9 +49,20 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import threading
 
+    from services.common.config import load_service_config
+    from services.common.errors import M2RError
+    from services.common.keys import check_name
     from services.common.paths import m2r_home
     from services.fleet.up import UpOptions, run_up
+    from services.router.settings import RouterSettings
 
+    try:
+        # Any section would do: the whole file is validated, the way every service does.
+        cfg = load_service_config(args.config, "router", RouterSettings)
+        fleet = check_name("fleet", args.fleet or (cfg.common.fleet if args.config else "local"))
+    except M2RError as e:
+        print(f"m2r up: bad configuration: {e}", file=sys.stderr)
+        return 2
     if args.masters < 1 or (args.episodes is not None and args.episodes < 1):
         print("m2r up: --masters and --episodes must be at least 1", file=sys.stderr)
         return 2
@@ -61,7 +80,10 @@ def run(args: argparse.Namespace) -> int:
         bottle=args.bottle,
         pace=args.pace,
         dashboard=not args.no_dashboard,
-        fleet=args.fleet or "local",
+        fleet=fleet,
+        config=str(args.config.resolve()) if args.config else "",
+        connect=list(args.connect or []),
+        zenoh=cfg.common.zenoh,
         calibration=args.calibration or "",
         learning=not args.no_learning,
         dashboard_ports=(args.web_port, args.grpc_port),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -17,10 +18,12 @@ class Child:
     log_path: Path
     proc: subprocess.Popen | None = None
     _log: object = field(default=None, repr=False)
+    _log_start: int = field(default=0, repr=False)  # the log's size before this run: earlier runs' lines
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in stop()
+        self._log_start = os.fstat(self._log.fileno()).st_size
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli.main", *self.args],
             stdout=self._log,
@@ -37,13 +40,23 @@ class Child:
         """Wait until a line of the child's log contains `text`; returns the rest of that line."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for line in self.log_path.read_text(errors="replace").splitlines():
+            exited = self.returncode is not None  # before reading: its last lines are then in the file
+            for line in self._lines_of_this_run(whole_only=not exited):
                 if text in line:
                     return line.split(text, 1)[1].strip()
-            if self.returncode is not None:
+            if exited:
                 return None
             time.sleep(0.1)
         return None
+
+    def _lines_of_this_run(self, *, whole_only: bool) -> list[str]:
+        """The lines this run wrote (the log is appended to: earlier runs' lines come first)."""
+        with open(self.log_path, "rb") as f:
+            f.seek(self._log_start)
+            data = f.read()
+        if whole_only:  # a line still being written may not hold all of its text yet
+            data = data[: data.rfind(b"\n") + 1]
+        return data.decode(errors="replace").splitlines()
 
     def stop(self, timeout_s: float = 30.0) -> int | None:
         if self.proc is None:

@@ -12,11 +12,12 @@ then the dashboard and the router: nothing acknowledged is lost and nothing unac
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from m2r.v1 import ingest_pb2
@@ -42,12 +43,20 @@ class UpOptions:
     exit_when_done: bool = False  # bounded runs: then train, evaluate, print the table, exit
     profile: str = "cpu"
     trials: int = 10
+    config: str = ""  # a config file every service is given (--config); empty: their defaults
+    connect: list[str] = field(default_factory=list)  # routers the fleet's router meshes with
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)  # the file's [zenoh], for up's own session
 
 
 def _services(opts: UpOptions, endpoint: str) -> tuple[Child, list[Child], list[Child]]:
     logs = opts.home / "logs"
-    common = ["--connect", endpoint, "--fleet", opts.fleet]
-    router = Child("router", ["router", "--listen", endpoint, "--fleet", opts.fleet], logs / "router.log")
+    config = ["--config", opts.config] if opts.config else []
+    # The flags after --config override its [zenoh] connect and [router] listen: all on loopback.
+    common = [*config, "--connect", endpoint, "--fleet", opts.fleet]
+    mesh = [arg for other in opts.connect for arg in ("--connect", other)]
+    router = Child(
+        "router", ["router", *config, "--listen", endpoint, "--fleet", opts.fleet, *mesh], logs / "router.log"
+    )
     backbone = [Child("ingest", ["ingest", *common], logs / "ingest.log")]
     if opts.dashboard:
         web, grpc = (str(p) for p in opts.dashboard_ports)
@@ -156,7 +165,8 @@ def run_up(opts: UpOptions, stop: threading.Event) -> int:
             url = dashboard.wait_for_text("open the viewer at ", 30)
             print(f"m2r up: dashboard at {url}" if url else f"m2r up: no dashboard; see {dashboard.log_path}")
         board = StatusBoard()
-        with open_session(ZenohSettings(connect=[endpoint])) as session:
+        status_zenoh = dataclasses.replace(opts.zenoh, mode="client", connect=[endpoint], listen=[])
+        with open_session(status_zenoh) as session:
             sub = session.declare_subscriber(FleetKeys(opts.fleet).ingest_status(), board.on_sample)
             while not stop.wait(2.0):
                 print(f"[{time.strftime('%H:%M:%S')}] {board.line(masters)}", flush=True)

@@ -8,7 +8,12 @@ from services.common.cli_args import add_service_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_service_arguments(parser)
+    # A router is nobody's client: its --connect names the routers it meshes with.
+    add_service_arguments(
+        parser,
+        connect_help="another router to mesh with, e.g. tcp/10.0.0.2:7447 (repeatable; replaces [router] "
+        "connect)",
+    )
     parser.add_argument(
         "--listen",
         action="append",
@@ -27,4 +32,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.listen:
         cfg.service.listen = list(args.listen)
+    if args.connect:  # the helper put it in [zenoh] connect, which the router does not use
+        cfg.service.connect = list(args.connect)
     return serve(cfg)

@@ -36,8 +36,10 @@ def serve(cfg: ServiceConfig[RouterSettings], stop: threading.Event | None = Non
         token = session.liveliness().declare_token(
             FleetKeys(cfg.common.fleet).alive("router", str(session.zid()))
         )
+        mesh = f", meshing with {', '.join(settings.connect)}" if settings.connect else ""
         print(
-            f"m2r router: fleet {cfg.common.fleet!r}, listening on {', '.join(settings.listen)}", flush=True
+            f"m2r router: fleet {cfg.common.fleet!r}, listening on {', '.join(settings.listen)}{mesh}",
+            flush=True,
         )
         stop.wait()
         token.undeclare()

@@ -95,6 +95,29 @@ def test_a_missing_or_broken_file_is_named(tmp_path: Path) -> None:
         load_service_config(write(tmp_path, "fleet = \n"), "router", RouterSettings)
 
 
+def test_a_directory_or_a_file_that_is_not_utf8_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=f"cannot read config file {tmp_path}: Is a directory"):
+        load_service_config(tmp_path, "router", RouterSettings)
+    latin1 = tmp_path / "latin1.toml"
+    latin1.write_bytes('fleet = "café"\n'.encode("latin-1"))
+    with pytest.raises(ConfigError, match=f"config file {latin1} is not UTF-8 text"):
+        load_service_config(latin1, "router", RouterSettings)
+
+
+@pytest.mark.parametrize("kind", ["directory", "latin-1"])
+def test_the_command_says_bad_configuration_not_a_traceback(tmp_path: Path, kind: str) -> None:
+    path = tmp_path
+    if kind == "latin-1":
+        path = tmp_path / "m2r.toml"
+        path.write_bytes('fleet = "café"\n'.encode("latin-1"))
+    result = subprocess.run(
+        m2r_command("ingest", "--config", str(path)), capture_output=True, text=True, cwd=REPO, timeout=60
+    )
+    assert result.returncode == 2, result.stderr
+    assert "m2r ingest: bad configuration: " in result.stderr and str(path) in result.stderr
+    assert "Traceback" not in result.stderr
+
+
 def test_the_shipped_station_example_is_valid() -> None:
     cfg = load_service_config(REPO / "deploy" / "stations" / "station-1.toml", "master", MasterSettings)
     assert cfg.common.fleet == "lab" and cfg.service.station == "station-1"
