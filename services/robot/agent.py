@@ -27,6 +27,7 @@ from pathlib import Path
 from m2r.v1 import robot_pb2
 from services.common import wire
 from services.common.config import ServiceConfig
+from services.common.errors import ConfigError
 from services.common.keys import FleetKeys
 from services.common.session import open_session
 from services.robot.robot import Robot
@@ -115,6 +116,24 @@ class RobotAgent:
                 return
 
     # -- the episode loop -----------------------------------------------------------------------------
+    def make_watcher(self, session) -> ModelWatcher:
+        """The watcher of the configured policy, refusing versions this robot cannot feed."""
+        s = self.settings
+        return ModelWatcher(
+            session,
+            self.keys,
+            s.policy_name,
+            s.policy,
+            self.trusted,
+            self.registry_root,
+            self.cache_root,
+            fetch_timeout_s=s.fetch_timeout_s,
+            device=s.device,
+            trusted_keys_dir=self.trusted_keys_dir,
+            observation_spec=self.robot.observation_spec,
+            control_hz=s.control_hz,
+        )
+
     def run(self, stop: threading.Event, episodes: int | None = None) -> int:
         """Run until `stop` or `episodes` episodes; 0 when it ended in order, 1 after a protective stop."""
         import zenoh
@@ -129,18 +148,7 @@ class RobotAgent:
                 ),
                 congestion_control=zenoh.CongestionControl.DROP,
             )
-            self.watcher = ModelWatcher(
-                session,
-                self.keys,
-                s.policy_name,
-                s.policy,
-                self.trusted,
-                self.registry_root,
-                self.cache_root,
-                fetch_timeout_s=s.fetch_timeout_s,
-                device=s.device,
-                trusted_keys_dir=self.trusted_keys_dir,
-            )
+            self.watcher = self.make_watcher(session)
             self.watcher.start()
             status_stop = threading.Event()
             status_thread = threading.Thread(
@@ -175,16 +183,23 @@ class RobotAgent:
                 continue
             waiting_logged = False
             if self.runtime is None or swapped:
-                steps_before = self.runtime.steps_total if self.runtime is not None else 0
-                self.counters["steps"] += steps_before
                 pace = s.pace if s.backend == "twin" else 1.0
-                self.runtime = PolicyRuntime(
-                    self.robot,
-                    loaded,
-                    rule=self.rule,
-                    control_hz=s.control_hz,
-                    wall_period_s=(1.0 / s.control_hz / pace) if pace > 0 else None,
-                )
+                try:
+                    runtime = PolicyRuntime(
+                        self.robot,
+                        loaded,
+                        rule=self.rule,
+                        control_hz=s.control_hz,
+                        wall_period_s=(1.0 / s.control_hz / pace) if pace > 0 else None,
+                    )
+                except ConfigError as e:
+                    # The watcher checks this as it loads; should a version still fail here, it is refused
+                    # like one that failed loading, and the version before it (if any) keeps running.
+                    self.watcher.refuse_current(str(e))
+                    continue
+                if self.runtime is not None:
+                    self.counters["steps"] += self.runtime.steps_total
+                self.runtime = runtime
             seed = s.seed + self.episode
             self.episode += 1
             self.versions_run.append(loaded.version)

@@ -5,7 +5,8 @@ One control step, in order:
     observation  robot.observe(): stereo 256² views, joint/tip state, F/T window (robot clock stamps)
     transition   SubtaskTracker.update (services.robot.transitions): GraspBottle → GraspCap → Rotate → done
     checks       protective stop → hold and end the episode; an observation older than
-                 max_observation_age_s → hold ("stale_observation")
+                 max_observation_age_s → hold ("stale_observation"); in a subtask whose networks read
+                 the F/T rows, F/T rows that old → hold ("stale_wrench": a silent sensor)
     views        each eye JPEG-encoded and decoded to the version's global size exactly as the training
                  data was (master agent: JPEG q90; trainer.dataset.episode.decode_view), the arms painted
                  out where the version's profile masks them (trainer.dataset.arm_mask), floats in [0, 1]
@@ -59,6 +60,8 @@ class LoadedPolicy:
     model_version: object = field(repr=False, default=None)  # trainer.registry.store.ModelVersion
     wrench_history: int = 0  # control periods of mean F/T before the raw window (trainer.profiles)
     arm_mask: object = None  # trainer.dataset.arm_mask.ArmMask the version's views were masked with
+    # the subtasks whose networks read the F/T rows (the paper's: Rotate's force net)
+    wrench_subtasks: tuple[str, ...] = ("Rotate",)
 
     @classmethod
     def from_model_version(
@@ -86,7 +89,12 @@ class LoadedPolicy:
             model_version=mv,
             wrench_history=int(config.get("wrench_history", 0)),
             arm_mask=_arm_mask(mv, config),
+            wrench_subtasks=tuple(s for s, spec in policy.subtasks.items() if spec.get("uses_wrench")),
         )
+
+    def check_robot(self, spec, period_s: float) -> None:
+        """ConfigError when a robot with observation spec `spec` cannot feed this version at period_s."""
+        WrenchInput.for_policy(self, spec, period_s)
 
     def mask_for(self, subtask: str):
         """The arm mask the version's `subtask` views go through, None when they are not masked."""
@@ -132,17 +140,21 @@ class EpisodeResult:
     holds: dict[str, int]
     overruns: int
     inference_subtasks: list[str] = field(default_factory=list)  # the subtask of each inference_ms
+    step_subtasks: list[str] = field(default_factory=list)  # the subtask of each step_ms
 
 
 class WrenchInput:
     """The F/T rows a version reads, built from observations as its training data was
     (trainer.dataset.steps): the mean wrench of each of the last `history` control periods, oldest first
-    (before an episode's first step: its first period), then the last `window` raw samples (0: all the
-    observation holds). One per episode: it keeps the periods it has seen."""
+    (before an episode's first step: its first period; a period without a new sample: the latest
+    sample), then the last `window` raw samples (0: all the observation holds). One per episode, called
+    once every control period (holds too, as training has a row for every period): it keeps the periods
+    it has seen."""
 
     def __init__(self, window: int, history: int, period_rows: int) -> None:
         self.window, self.history, self.period_rows = window, history, max(1, period_rows)
         self._past: deque[np.ndarray] = deque(maxlen=max(1, history))
+        self._stamp_ns: int | None = None  # of the newest row at the previous call
 
     @classmethod
     def for_policy(cls, policy: LoadedPolicy, spec, period_s: float) -> WrenchInput:
@@ -159,12 +171,15 @@ class WrenchInput:
             )
         return cls(policy.wrench_window, policy.wrench_history, period_rows)
 
-    def __call__(self, wrench: np.ndarray) -> np.ndarray:
-        """(rows, 12) newest last → (history + window, 12)."""
+    def __call__(self, wrench: np.ndarray, stamp_ns: int | None = None) -> np.ndarray:
+        """(rows, 12) newest last, the newest row's `stamp_ns` → (history + window, 12)."""
         raw = wrench[-self.window :] if self.window else wrench
         if not self.history:
             return raw
-        mean = wrench[-self.period_rows :].mean(axis=0)
+        silent = stamp_ns is not None and stamp_ns == self._stamp_ns
+        self._stamp_ns = stamp_ns
+        # a silent sensor's ring is frozen: its period mean is an old period's, training takes the latest
+        mean = wrench[-1] if silent else wrench[-self.period_rows :].mean(axis=0)
         if not self._past:
             self._past.extend([mean] * self.history)
         else:
@@ -232,6 +247,8 @@ class PolicyRuntime:
         self.policy = policy
         self.rule = rule or TransitionRule()
         self.period_s = 1.0 / control_hz
+        # a version the robot cannot feed fails here, before any episode begins (ConfigError)
+        policy.check_robot(robot.observation_spec, self.period_s)
         self.wall_period_s = wall_period_s  # None: as fast as the robot steps (the twin in evaluation)
         self.max_steps = max_steps
         self.latency = LatencyWindow()  # whole steps
@@ -250,7 +267,7 @@ class PolicyRuntime:
     ) -> EpisodeResult:
         policy, robot = self.policy, self.robot
         tracker = SubtaskTracker(self.rule, self.period_s)
-        inference, inference_subtasks, step_times = [], [], []
+        inference, inference_subtasks, step_times, step_subtasks = [], [], [], []
         holds: dict[str, int] = {}
         overruns = 0
         outcome = "done"
@@ -293,12 +310,19 @@ class PolicyRuntime:
                 self._record(on_step, step, obs, subtask, None, sent, 0.0, t0, transition)
                 break
             action, infer_ms = None, 0.0
+            # every control period adds its row to the F/T history, a held one too (as in training)
+            window = wrench_input(obs.wrench, obs.wrench_stamp_ns)
             if safety.is_stale(min(obs.stamp_ns, obs.views_stamp_ns), robot.now_ns(), robot.limits):
                 sent = robot.hold("stale_observation")
+            elif subtask in policy.wrench_subtasks and safety.is_stale(
+                obs.wrench_stamp_ns, robot.now_ns(), robot.limits
+            ):
+                if self.hold_reason != "stale_wrench":
+                    log.warning("%s: the F/T rows its networks read stopped coming: holding", subtask)
+                sent = robot.hold("stale_wrench")  # frozen forces would steer the force net blind
             else:
                 arm = policy.arms.get(subtask, ACTING_ARM[subtask])
                 views = view_tensor(obs, policy.view_size, arm_mask=policy.mask_for(subtask))
-                window = wrench_input(obs.wrench)
                 t1 = time.perf_counter_ns()
                 action = policy.policy.act(subtask, views, obs.state7[arm], window)
                 infer_ms = (time.perf_counter_ns() - t1) / 1e6
@@ -320,6 +344,7 @@ class PolicyRuntime:
                 self.mode, self.hold_reason = "running", ""
             step_ms = self._record(on_step, step, obs, subtask, action, sent, infer_ms, t0, transition)
             step_times.append(step_ms)
+            step_subtasks.append(subtask)
             self.latency.add(step_ms)
             step += 1
             self.steps_total += 1
@@ -342,6 +367,7 @@ class PolicyRuntime:
             inference_ms=inference,
             inference_subtasks=inference_subtasks,
             step_ms=step_times,
+            step_subtasks=step_subtasks,
             holds=holds,
             overruns=overruns,
         )

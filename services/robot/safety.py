@@ -16,6 +16,7 @@ it (InterventionCounter → RobotStatus.interventions):
                             joint moves more; if even the shortest step jumps (an IK branch flip, a
                             singularity), the arm holds
     stale_observation       the observation is older than max_observation_age_s: hold
+    stale_wrench            the F/T rows are that old, in a subtask whose networks read them: hold
     stalled_policy          no new command for stall_periods control periods: hold
     protective_stop         the controller stopped an arm: hold until a person clears it
 
@@ -63,6 +64,7 @@ RULES: tuple[str, ...] = (
     "joint_limit",
     "joint_step",
     "stale_observation",
+    "stale_wrench",
     "stalled_policy",
     "protective_stop",
 )

@@ -21,7 +21,8 @@ on a one-box fleet), the robot's cache (`cache_root`), else fetched over Zenoh i
 (trainer.registry.publish.fetch_version: manifest signature checked before any weight is asked for, every
 file's sha256, safetensors only). A fetched manifest must also be the announced one (sha256 and signature
 of the announcement, trainer.registry.announce.check_announcement). Loading is trainer.registry.store.
-load_version (verified again) and building every network (services.robot.runtime.LoadedPolicy).
+load_version (verified again), building every network (services.robot.runtime.LoadedPolicy) and, given
+the robot's `observation_spec`, checking that the robot keeps the F/T rows the version reads per step.
 
 A version that fails any of this is refused: counted (`refused_versions`), logged with the reason, never
 tried again by this process, and the current version keeps running. A fetch that got nothing (the trainer
@@ -47,6 +48,7 @@ from pathlib import Path
 
 from services.common.errors import M2RError
 from services.common.keys import FleetKeys
+from services.robot.robot import ObservationSpec
 from services.robot.runtime import LoadedPolicy
 from trainer.registry.trust import Keyring
 
@@ -90,9 +92,12 @@ class ModelWatcher:
         key_reread_s: float = KEY_REREAD_S,
         alias_ask_retry_s: float = ALIAS_ASK_RETRY_S,
         clock: Callable[[], float] = time.monotonic,
+        observation_spec: ObservationSpec | None = None,
+        control_hz: float = 10.0,
     ) -> None:
         """`trusted`: the keys trusted now; `trusted_keys_dir` (None: a fixed set) is where they are read
-        again after a signature failure."""
+        again after a signature failure; `observation_spec` (None: not checked) and `control_hz`: the
+        robot's, a version it cannot feed is refused."""
         from trainer.registry import store
 
         if selector not in SELECTORS:
@@ -107,8 +112,11 @@ class ModelWatcher:
         self.cache_root = Path(cache_root)
         self.fetch_timeout_s = fetch_timeout_s
         self.device = device
+        self.observation_spec = observation_spec
+        self.period_s = 1.0 / control_hz
         self.counters = WatcherCounters()
         self.current: LoadedPolicy | None = None
+        self._previous: LoadedPolicy | None = None  # the current one before the last swap
         self._lock = threading.Lock()  # the dictionaries below and the counters
         self._load_lock = threading.Lock()  # one fetch/load at a time
         self._announced: dict[str, object] = {}  # version → ModelAnnouncement (verified or not yet)
@@ -168,14 +176,14 @@ class ModelWatcher:
         try:
             ann = decode_announcement(sample.payload.to_bytes())
         except M2RError as e:
-            self.counters.bad_announcements += 1
+            self._count("bad_announcements")
             log.warning("ignoring an undecodable model announcement: %s", e)
             return
         if ann.policy != self.policy_name:
             return
-        self.counters.announcements += 1
         log.info("announced: %s/%s", ann.policy, ann.version)
         with self._lock:
+            self.counters.announcements += 1
             self._announced[ann.version] = ann
         if self.selector == "latest" or self.selector == ann.version:
             self._queue.put(ann.version)
@@ -186,7 +194,7 @@ class ModelWatcher:
         try:
             change = decode_alias_change(sample.payload.to_bytes())
         except M2RError as e:
-            self.counters.bad_alias_changes += 1
+            self._count("bad_alias_changes")
             log.warning("ignoring a bad alias change on %s: %s", sample.key_expr, e)
             return
         if (change.policy, change.alias) != (self.policy_name, "promoted"):
@@ -198,8 +206,10 @@ class ModelWatcher:
         """Remember the alias change unless an already known one is newer; prefetch its version."""
         with self._lock:
             known = self._alias
-            if known is not None and change.changed_wall_ns < known.changed_wall_ns:
-                return  # e.g. the answer to asking, overtaken by a change announced meanwhile
+            # older: e.g. the answer to asking, overtaken by a change announced meanwhile; equal: the
+            # same change heard twice (announced and asked for), not another one
+            if known is not None and change.changed_wall_ns <= known.changed_wall_ns:
+                return
             self._alias = change
             self.counters.alias_changes += 1
         was = f", was {change.previous}" if change.previous else ""
@@ -306,8 +316,14 @@ class ModelWatcher:
 
     def _reread_keys(self) -> bool:
         changed = self.keyring.reread()
-        self.counters.trusted_key_rereads = self.keyring.rereads
+        with self._lock:
+            self.counters.trusted_key_rereads = self.keyring.rereads
         return changed
+
+    def _count(self, counter: str) -> None:
+        """One more of `counter`: the Zenoh callbacks, the worker and the episode loop all count."""
+        with self._lock:
+            setattr(self.counters, counter, getattr(self.counters, counter) + 1)
 
     def select(self) -> tuple[LoadedPolicy | None, bool]:
         """The policy for the next episode and whether it changed: the desired version if it loads, else
@@ -323,8 +339,8 @@ class ModelWatcher:
             return current, False
         with self._lock:
             self._ready.clear()  # taken now; older prefetched versions are not wanted any more
-        self.current = loaded
-        self.counters.swaps += 0 if current is None else 1
+            self.counters.swaps += 0 if current is None else 1
+        self._previous, self.current = current, loaded
         log.info(
             "policy %s/%s for the next episode%s",
             self.policy_name,
@@ -332,6 +348,19 @@ class ModelWatcher:
             f" (was {current.version})" if current else "",
         )
         return loaded, True
+
+    def refuse_current(self, why: str) -> LoadedPolicy | None:
+        """The version select() just took failed at its episode start: refuse it (counted, never tried
+        again) and go back to the one before it (None: none), which is returned."""
+        failed = self.current
+        if failed is None:
+            return None
+        self._refuse(failed.version, why)
+        with self._lock:
+            if self._previous is not None:
+                self.counters.swaps -= 1  # counted when it was taken; no swap happened
+        self.current, self._previous = self._previous, None
+        return self.current
 
     def _obtain(self, version: str) -> LoadedPolicy | None:
         """The loaded version (prefetched, or loaded now), or None when it is refused or cannot be had.
@@ -352,7 +381,7 @@ class ModelWatcher:
         try:
             loaded = self._load_trusting_rotated_keys(version)
         except FetchError as e:
-            self.counters.fetch_failures += 1
+            self._count("fetch_failures")
             log.warning("cannot fetch %s/%s yet: %s; will try again", self.policy_name, version, e)
             return None
         except SignatureError as e:
@@ -420,10 +449,13 @@ class ModelWatcher:
                     self.keyring.keys,
                     timeout_s=self.fetch_timeout_s,
                 )
-                self.counters.fetched += 1
+                self._count("fetched")
         with self._lock:
             ann = self._announced.get(version)
         if ann is not None:
             check_announcement(ann, (path / store.MANIFEST).read_bytes(), self.keyring.keys)
         mv = store.load_version(path, self.keyring.keys, expect=expect)
-        return LoadedPolicy.from_model_version(mv, device=self.device)
+        loaded = LoadedPolicy.from_model_version(mv, device=self.device)
+        if self.observation_spec is not None:  # else it would fail only once it is the current version
+            loaded.check_robot(self.observation_spec, self.period_s)
+        return loaded

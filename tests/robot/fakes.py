@@ -28,6 +28,7 @@ class KinematicRobot(Robot):
         self.period_s = period_s
         self.clock_ns = 0
         self.stale_by_ns = 0  # observations claim to be this much older than now
+        self.wrench_stale_by_ns = 0  # the F/T rows alone: a sensor that went silent
         self.protective = False
         self.sent: list[Sent] = []
 
@@ -57,7 +58,7 @@ class KinematicRobot(Robot):
             state7={arm: self.tip_state7(self.q[arm], self.grip[arm]) for arm in ARMS},
             gripper_gap_m=gap,
             wrench=ring.window(),
-            wrench_stamp_ns=self.clock_ns,
+            wrench_stamp_ns=self.clock_ns - self.wrench_stale_by_ns,
             protective_stop=self.protective,
             fault="right arm protective stop" if self.protective else "",
         )

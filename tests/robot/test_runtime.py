@@ -272,3 +272,80 @@ def test_a_version_with_a_bad_arm_mask_is_refused_as_a_config_error(bad) -> None
     with pytest.raises(ConfigError, match="bad arm_mask"):
         _arm_mask(SimpleNamespace(path="v0009"), {"arm_mask": bad})
     assert _arm_mask(SimpleNamespace(path="v0009"), {}).enabled is False  # versions before the mask
+
+
+def test_a_version_that_needs_more_f_t_rows_than_the_robot_keeps_cannot_make_a_runtime() -> None:
+    """Refused where the runtime is made (an episode start), before the robot is told to begin one."""
+    from dataclasses import replace
+
+    from services.common.errors import ConfigError
+
+    robot = KinematicRobot()
+    greedy = replace(
+        scripted_policy(lambda *_: np.zeros(7)), wrench_window=robot.observation_spec.wrench_window + 1
+    )
+    with pytest.raises(ConfigError, match="F/T samples per step"):
+        PolicyRuntime(robot, greedy)
+    PolicyRuntime(robot, scripted_policy(lambda *_: np.zeros(7)))  # 8 rows: fine
+
+
+def test_a_silent_f_t_sensor_holds_the_subtasks_whose_networks_read_it(loaded_smoke) -> None:
+    from dataclasses import replace
+
+    assert loaded_smoke.wrench_subtasks == ("Rotate",)  # from the version's routing: the force net
+    robot = KinematicRobot()
+    reads = replace(scripted_policy(lambda *_: np.zeros(7)), wrench_subtasks=("GraspBottle",))
+    blind = scripted_policy(lambda *_: np.zeros(7))  # GraspBottle's networks read no F/T
+    with robot:
+        robot.wrench_stale_by_ns = int(0.5e9)  # views and joints fresh
+        held = PolicyRuntime(robot, reads, max_steps=3).run_episode()
+        ran = PolicyRuntime(robot, blind, max_steps=3).run_episode()
+    assert held.holds == {"stale_wrench": 3} and reads.policy.calls == []
+    assert robot.interventions["stale_wrench"] == 3
+    assert ran.holds == {} and blind.policy.calls == ["GraspBottle"] * 3
+
+
+class _CountingWrenchRobot(KinematicRobot):
+    """Every F/T row of step k reads k; step `stale_step`'s joints and views are stale (a hold)."""
+
+    stale_step = 1
+
+    def _read(self):
+        obs = super()._read()
+        k = len(self.sent)
+        obs.wrench = np.full((64, 12), float(k))
+        if k == self.stale_step:
+            obs.stamp_ns = obs.views_stamp_ns = self.clock_ns - int(0.5e9)
+        return obs
+
+
+def test_a_hold_still_adds_its_control_period_to_the_f_t_history() -> None:
+    """Training has a history row for every control period (trainer.dataset.steps), holds or not."""
+    from dataclasses import replace
+
+    robot = _CountingWrenchRobot()
+    policy = replace(scripted_policy(lambda *_: np.zeros(7)), wrench_history=2)
+    seen = []
+    act = policy.policy.act
+    policy.policy.act = lambda s, v, st, wrench=None: seen.append(wrench) or act(s, v, st, wrench)
+    with robot:
+        result = PolicyRuntime(robot, policy, max_steps=3).run_episode()
+    assert result.holds == {"stale_observation": 1} and len(seen) == 2
+    assert seen[0][:2, 0].tolist() == [0.0, 0.0]  # padded with the first period
+    assert seen[1][:2, 0].tolist() == [1.0, 2.0]  # the held step's period, then this one
+
+
+def test_a_period_without_f_t_samples_takes_the_latest_sample_as_training_does() -> None:
+    """trainer.dataset.steps.period_means: a period with no sample takes the latest one before its end."""
+    from services.robot.runtime import WrenchInput
+    from trainer.dataset.steps import period_means
+
+    t_ns = np.arange(1, 501) * 2_000_000  # 500 Hz for 1 s, then the sensor goes silent
+    samples = np.random.default_rng(0).normal(size=(len(t_ns), 12))
+    rows = WrenchInput(window=4, history=3, period_rows=50)
+    for t in range(700, 1400, 100):  # the runtime's steps every 100 ms, ms
+        newest = int(np.searchsorted(t_ns, t * 1_000_000, side="right"))
+        got = rows(samples[newest - 64 : newest], int(t_ns[newest - 1]))
+    ends = 1_300_000_000 - 100_000_000 * np.arange(2, -1, -1)
+    expected = period_means(t_ns, samples, ends[None], 100_000_000)[0]
+    assert np.allclose(got[:3], expected) and np.allclose(got[:3], samples[-1])

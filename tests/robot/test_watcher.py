@@ -87,3 +87,55 @@ def test_a_malformed_version_selector_is_refused_up_front(home: Path, tmp_path: 
 
     with pytest.raises(RegistryError, match="not a version name"):
         watcher(home, "newest", tmp_path)
+
+
+def test_a_version_that_reads_more_f_t_rows_than_the_robot_keeps_is_refused(
+    home: Path, tmp_path: Path
+) -> None:
+    """Checked against the robot's observation spec when the version loads, not at its first episode."""
+    from services.robot.robot import ObservationSpec
+    from trainer.profiles import get_profile
+
+    smoke_version(home)  # reads 50 rows a step: a control period of its F/T history at 500 Hz
+    trusted = signing.trusted_keys(home / "keys")
+    spec = ObservationSpec(wrench_window=56)
+    w = ModelWatcher(
+        None, KEYS, POLICY, "latest", trusted, store.models_root(home), tmp_path / "c", observation_spec=spec
+    )
+    assert w.select()[0].version == "v0001"
+    smoke_version(home, profile=get_profile("smoke", wrench_window=60))
+    loaded, changed = w.select()
+    assert (loaded.version, changed) == ("v0001", False) and w.counters.refused_versions == 1
+    assert "reads 60 F/T samples per step; the robot keeps 56" in w.counters.refused["v0002"]
+
+
+def test_the_counters_change_under_the_lock_and_a_repeated_alias_change_counts_once(
+    home: Path, tmp_path: Path
+) -> None:
+    from types import SimpleNamespace
+
+    from services.robot.watcher import WatcherCounters
+
+    smoke_version(home)
+    w = watcher(home, "promoted", tmp_path)
+
+    class Guarded(WatcherCounters):
+        def __setattr__(self, name, value) -> None:
+            assert w._lock.locked(), f"{name} changed without the lock"
+            super().__setattr__(name, value)
+
+    with w._lock:
+        w.counters = Guarded()
+    bad = SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: b"\xff not a message"), key_expr="k")
+    w._on_announcement(bad)
+    w._on_alias_change(bad)
+    change = SimpleNamespace(
+        policy=POLICY, alias="promoted", version="v0001", changed_wall_ns=5, previous="", action="promote"
+    )
+    w._take_alias(change, "announced")
+    w._take_alias(change, "asked for")  # the answer to asking, the same change: not another one
+    assert w.counters.alias_changes == 1
+    assert (w.counters.bad_announcements, w.counters.bad_alias_changes) == (1, 1)
+    assert w.select()[0].version == "v0001"
+    w._take_alias(SimpleNamespace(**{**vars(change), "changed_wall_ns": 6}), "announced")
+    assert w.counters.alias_changes == 2
