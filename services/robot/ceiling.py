@@ -4,6 +4,8 @@ hand-over from that oracle to a learned policy (`m2r eval --from SUBTASK`)."""
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from services.robot.evaluate import SUBTASKS, EvalConfig, TrialStart, run_trial
@@ -81,7 +83,11 @@ class DemonstrationSource:
         from services.sim.calibration_session import calibrate
 
         self.rig.__enter__()
-        self.calibration = calibrate(self.rig, self.calibration_waypoints, seed=0).calibration
+        try:
+            self.calibration = calibrate(self.rig, self.calibration_waypoints, seed=0).calibration
+        except BaseException:
+            self.rig.__exit__(*sys.exc_info())  # `with` never reaches __exit__ when __enter__ raises
+            raise
         return self
 
     def __exit__(self, *exc) -> None:

@@ -51,10 +51,20 @@ def run(args: argparse.Namespace) -> int:
     if cfg is None:
         return 2
     s = cfg.service
-    for name in ("backend", "policy", "policy_name", "robot_id", "bottle", "seed", "pace"):
+    from services.common.config import from_mapping
+
+    flags = {"backend": "--backend", "policy": "--policy", "policy_name": "--policy-name"}
+    flags |= {"robot_id": "--id", "bottle": "--bottle", "seed": "--seed", "pace": "--pace"}
+    for name, flag in flags.items():
         value = getattr(args, name)
-        if value is not None:
-            setattr(s, name, value)
+        if value is None:
+            continue
+        try:  # a flag meets the limits the same setting meets in the config file
+            from_mapping(RobotSettings, {name: value}, "robot")
+        except M2RError as e:
+            print(f"m2r robot: {flag}: {e}", file=sys.stderr)
+            return 2
+        setattr(s, name, value)
     if args.episodes is not None and args.episodes < 1:
         print("m2r robot: --episodes must be at least 1", file=sys.stderr)
         return 2

@@ -44,8 +44,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", type=Path, metavar="FILE", help="TOML config ([robot] safety, transitions)"
     )
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--max-seconds", type=float, help="cap every subtask's time budget (s)")
+    parser.add_argument(
+        "--threads", type=threads_arg, default=1, help="torch threads (default 1; 0: one per core)"
+    )
+    parser.add_argument(
+        "--max-seconds", type=positive_seconds, help="cap every subtask's time budget (s, more than 0)"
+    )
     parser.add_argument(
         "--until",
         choices=SUBTASK_NAMES,
@@ -70,6 +74,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "through the same runtime, and success counts from it (scores one subtask's networks on their "
         "own, e.g. a version trained with `m2r train --subtask Rotate`)",
     )
+
+
+def threads_arg(text: str) -> int:
+    """--threads: a count of torch threads, 0 for one per core (as `m2r train --threads 0`)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n}: must be >= 0 (0: one per core)")
+    return n
+
+
+def positive_seconds(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not x > 0:  # NaN too
+        raise argparse.ArgumentTypeError(f"{text}: must be more than 0 s")
+    return x
+
+
+def set_torch_threads(requested: int) -> None:
+    import torch
+
+    from trainer.train_cli import _threads
+
+    torch.set_num_threads(_threads(requested))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,7 +144,6 @@ def load_selected_version(args: argparse.Namespace):
 def _run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    import torch
     from tqdm import tqdm
 
     from services.common.config import load_service_config
@@ -119,7 +151,7 @@ def _run(args: argparse.Namespace) -> int:
     from services.robot.runtime import LoadedPolicy
     from services.robot.settings import RobotSettings
 
-    torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     settings = load_service_config(args.config, "robot", RobotSettings).service
     home, policy, version, mv = load_selected_version(args)
     config_subtasks = E.EvalConfig(until=args.until, handoff=args.handoff).subtasks

@@ -265,8 +265,8 @@ def run_trial(
     if first_fail and unstable:  # MuJoCo reset the state mid-trial: what the detector saw after is moot
         reasons[first_fail] = unstable
     failure = f"{first_fail}: {reasons[first_fail]}" if first_fail else ""
-    if trial_writer is not None:
-        trial_writer.finish(all(cumulative.values()))
+    if trial_writer is not None:  # the scored subtasks' success: those after --until were never tried
+        trial_writer.finish(cumulative[subtasks[-1]])
     after = robot.interventions.snapshot()
     return TrialResult(
         index=index,
@@ -328,9 +328,10 @@ def evaluate(
                 trial, run = run_trial(i, start, robot, runtime, writer, config.subtasks)
                 trials.append(trial)
                 acted = zip(run.inference_ms, run.inference_subtasks, strict=True)
+                stepped = zip(run.step_ms, run.step_subtasks, strict=True)
                 # the policy's steps, not the demonstration's before a hand-over
                 inference.extend(ms for ms, s in acted if s in config.subtasks)
-                steps.extend(run.step_ms)
+                steps.extend(ms for ms, s in stepped if s in config.subtasks)
                 if progress is not None:
                     progress(trial)
     finally:

@@ -16,6 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from services.robot.eval_cli import load_selected_version, run_guarded, set_torch_threads, threads_arg
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True, metavar="VERSION", help="v0003, 3, latest or promoted")
@@ -24,12 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the per-step errors as JSON")
     parser.add_argument("--markdown", type=Path, metavar="FILE", help="write the table")
     parser.add_argument("--home", type=Path, help="data directory (default: $M2R_HOME, else ./var)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument(
+        "--threads", type=threads_arg, default=1, help="torch threads (default 1; 0: one per core)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.robot.eval_cli import run_guarded
-
     if args.episodes < 1:
         print("m2r gap: --episodes must be at least 1", file=sys.stderr)
         return 2
@@ -37,15 +39,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import torch
     from tqdm import tqdm
 
-    from services.robot.eval_cli import load_selected_version
     from services.robot.gap import measure_gap
     from services.robot.runtime import LoadedPolicy
     from services.robot.transitions import SUBTASKS
 
-    torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     home, _policy, version, mv = load_selected_version(args)
     loaded = LoadedPolicy.from_model_version(mv, subtasks=())
     subtasks = tuple(s for s in SUBTASKS if s in loaded.policy.subtasks)

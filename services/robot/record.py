@@ -20,6 +20,7 @@ Recorder: one tab per trial): stereo with the predicted gaze, F/T, joints, 3-D a
 
 from __future__ import annotations
 
+import logging
 import time
 import uuid
 from pathlib import Path
@@ -34,6 +35,8 @@ from services.kinematics.state import tip_from_state7
 from services.robot.robot import ARMS
 from services.robot.runtime import StepRecord
 from services.robot.transitions import SUBTASK_ENUM, Transition
+
+log = logging.getLogger("m2r.robot.record")
 
 SHARD_CHUNK_BYTES = 1 << 20
 RRD_NAME = "rollouts.rrd"
@@ -58,11 +61,20 @@ class RolloutWriter:
         self.rec.save(str(self.out_dir / RRD_NAME))
         self.recorder = Recorder(self.rec, DashboardSettings(wrench_every=5), KEYS)
         self.shards: list[Path] = []
+        self.open_trial: TrialWriter | None = None  # started, not finished (a trial that raised)
 
     def trial(self, index: int, seed: int, robot) -> TrialWriter:
-        return TrialWriter(self, f"trial-{index:03d}", seed, robot)
+        self.open_trial = TrialWriter(self, f"trial-{index:03d}", seed, robot)
+        return self.open_trial
 
     def close(self) -> None:
+        """Flush the recording; an unfinished trial's shard is closed as it stands (left `.partial`)."""
+        trial, self.open_trial = self.open_trial, None
+        if trial is not None:
+            try:  # its file and pending chunks, else kept by the I/O threads
+                trial.writer.close()
+            except Exception as e:  # cleanup after a failure: that failure is the news, not this one
+                log.warning("%s: closing the unfinished shard failed: %s", trial.station, e)
         self.recorder.flush()
         self.rec.flush()
         self.rec.disconnect()
@@ -193,5 +205,7 @@ class TrialWriter:
         }
         committed = self.writer.finish(metadata, self.final)
         self.parent.shards.append(committed.path)
+        if self.parent.open_trial is self:
+            self.parent.open_trial = None
         self.parent.recorder.flush()
         return committed.path

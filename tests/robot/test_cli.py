@@ -88,3 +88,49 @@ def test_a_bad_config_exits_2(home: Path) -> None:
     proc = robot_process(home, config="[robot]\ncontrol_hz = 0\n")
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 2 and "robot.control_hz" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["eval", "--policy", "1", "--json", "e.json", "--threads", "-1"], "--threads"),
+        (["eval", "--policy", "1", "--json", "e.json", "--max-seconds", "0"], "--max-seconds"),
+        (["eval", "--policy", "1", "--json", "e.json", "--max-seconds", "-2.5"], "--max-seconds"),
+        (["gap", "--policy", "1", "--threads", "-1"], "--threads"),
+    ],
+)
+def test_bad_eval_and_gap_flags_are_usage_errors_that_name_the_flag(argv, flag, capsys) -> None:
+    from services.cli.main import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2 and f"argument {flag}:" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["eval", "gap"])
+def test_threads_0_means_one_per_core_as_for_m2r_train(command, home: Path, tmp_path: Path, capsys) -> None:
+    import torch
+
+    from services.cli.main import main
+    from trainer.train_cli import _threads
+
+    smoke_version(home)
+    extra = ["--json", str(tmp_path / "e.json")] if command == "eval" else []
+    try:
+        # gets as far as the version (none such): the threads were set, not a torch traceback
+        assert main([command, "--home", str(home), "--policy", "v0009", "--threads", "0", *extra]) == 2
+        assert torch.get_num_threads() == _threads(0)
+    finally:
+        torch.set_num_threads(1)
+    assert "has no version v0009" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [(["--seed", "-1"], "--seed: robot.seed = -1"), (["--pace", "-1"], "--pace: robot.pace = -1.0")],
+)
+def test_robot_flags_meet_the_settings_limits(flags, named, capsys) -> None:
+    from services.cli.main import main
+
+    assert main(["robot", *flags]) == 2
+    assert named in capsys.readouterr().err

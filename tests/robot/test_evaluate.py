@@ -226,11 +226,13 @@ def test_from_rotate_the_demonstration_hands_over_to_the_policy_and_only_rotate_
     config = E.EvalConfig(bottle="A", rule=rule, handoff="Rotate")
     assert config.subtasks == ("Rotate",)
     routes: dict[str, set[str]] = {}
+    acted: list[str] = []
     original = C.Handoff.act
 
     def act(self, subtask, *args):
         action = original(self, subtask, *args)
         routes.setdefault(subtask, set()).add(action.route)
+        acted.append(subtask)
         return action
 
     monkeypatch.setattr(C.Handoff, "act", act)
@@ -241,6 +243,8 @@ def test_from_rotate_the_demonstration_hands_over_to_the_policy_and_only_rotate_
     assert trial.handed_over and [t["ended"] for t in trial.transitions][:2] == ["GraspBottle", "GraspCap"]
     assert [s.subtask for s in ev.result.subtasks] == [E.SUBTASK_ENUM["Rotate"]]
     assert ev.result.trials == 1 and ev.not_handed_over == 0
+    # step times like inference times: the policy's steps only (the twin never holds here)
+    assert len(ev.step_ms) == acted.count("Rotate") < trial.steps
     assert trial.failure.startswith("Rotate:")  # an untrained net does not open the cap in 1 s
     table = ev.to_markdown()
     assert "From Rotate on" in table and "| Bottle index | Rotate |" in table
@@ -284,3 +288,112 @@ def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch, tmp_pa
     assert (tmp_path / "MUJOCO_LOG.TXT").exists() and not (REPO / "MUJOCO_LOG.TXT").exists()
     again = E.evaluate(loaded_smoke, config, starts[1:])
     assert again.trials[0].physics_warnings == {} and again.trials[0].outcome != "protective_stop"
+
+
+class _FakeWorld:
+    def warning_counts(self) -> dict:
+        return {}
+
+    def instability(self) -> str:
+        return ""
+
+
+class _FakeTwin:
+    """What run_trial asks of a TwinRobot, without the physics."""
+
+    def __init__(self) -> None:
+        from services.robot.safety import InterventionCounter
+
+        self.interventions, self.world, self.repeat, self.on_tick = InterventionCounter(), _FakeWorld(), 0, []
+
+    def begin_episode(self, seed: int) -> None:
+        pass
+
+
+class _GraspBottleOnly:
+    """A runtime whose episode ends when GraspBottle ends, grasped (`--until GraspBottle`)."""
+
+    def run_episode(self, on_step=None, on_transition=None):
+        from services.robot.runtime import EpisodeResult
+        from services.robot.transitions import Transition
+
+        t = Transition("GraspBottle", "GraspCap", "grasped", 1.0)
+        on_transition(t)
+        return EpisodeResult("done", 10, [t], "GraspCap", [], [], {}, 0)
+
+
+def test_a_recorded_trial_succeeds_by_the_subtasks_it_scores(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`m2r eval --record --until GraspBottle`: a trial whose GraspBottle succeeded is a success in its
+    shard's EpisodeEnd and metadata, though GraspCap and Rotate were never reached."""
+    from services.sim import detectors
+
+    class Monitor:
+        def __init__(self, world) -> None:
+            self.outcome = detectors.TaskOutcome()
+
+        def update(self) -> None:
+            pass
+
+        def end(self, subtask: str) -> None:
+            self.outcome.success[subtask], self.outcome.reason[subtask] = True, "ok"
+
+    finished: list[bool] = []
+
+    class Writer:
+        def trial(self, *_):
+            return self
+
+        def step(self, _record) -> None:
+            pass
+
+        def transition(self, _t) -> None:
+            pass
+
+        def finish(self, success: bool) -> None:
+            finished.append(success)
+
+    monkeypatch.setattr(detectors, "TaskMonitor", Monitor)
+    start = E.TrialStart(7, "region")
+    trial, _ = E.run_trial(0, start, _FakeTwin(), _GraspBottleOnly(), Writer(), ("GraspBottle",))
+    assert trial.cumulative["GraspBottle"] and not trial.cumulative["GraspCap"] and trial.failure == ""
+    assert finished == [True]
+
+
+def test_an_aborted_trial_closes_its_shard(tmp_path: Path) -> None:
+    """A trial that raises leaves its shard writer open; closing the evaluation's writer closes it (a
+    .partial file, no open file or pending chunk left behind)."""
+    from types import SimpleNamespace
+
+    from services.robot.record import RolloutWriter
+
+    writer = RolloutWriter(tmp_path / "rollouts", policy_version="v0001", bottle="A")
+    trial = writer.trial(0, 7, SimpleNamespace(now_ns=lambda: 0))
+    assert not trial.writer._file.closed
+    writer.close()
+    assert trial.writer._file.closed and trial.writer.path.suffix == ".partial"
+    assert writer.shards == []
+
+
+def test_a_demonstration_source_whose_calibration_fails_lets_go_of_its_rig(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from services.sim import calibration_session
+
+    class Rig:
+        exited = None
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc) -> None:
+            Rig.exited = exc
+
+    def fail(*_a, **_k):
+        raise RuntimeError("no calibration")
+
+    monkeypatch.setattr(calibration_session, "calibrate", fail)
+    source = C.DemonstrationSource.__new__(C.DemonstrationSource)
+    source.rig, source.calibration_waypoints = Rig(), 4
+    with pytest.raises(RuntimeError, match="no calibration"), source:
+        pass
+    assert Rig.exited is not None and Rig.exited[0] is RuntimeError
