@@ -223,6 +223,11 @@ class TrainerService:
         except M2RError as e:
             log.error("retraining failed: %s", e)
             result = PassResult("failed", str(e), len(new))
+        except (OSError, RuntimeError) as e:
+            # not the trainer's own errors: a full disk under a checkpoint or a version, torch out of
+            # memory. Recorded like them, with the traceback, so a long-running service outlives them.
+            log.exception("retraining failed: %s: %s", type(e).__name__, e)
+            result = PassResult("failed", f"{type(e).__name__}: {e}", len(new))
         result.elapsed_s = time.perf_counter() - t0
         self._write_state(uids, result)
         return result
@@ -258,9 +263,13 @@ class TrainerService:
         """Passes every poll_s until `stop` is set (train=False: serve and announce only)."""
         while not stop.is_set():
             if train:
-                result = self.run_pass()
-                level = logging.INFO if result.outcome in ("nothing", "published") else logging.WARNING
-                log.log(level, "pass %d: %s: %s", self.passes, result.outcome, result.reason)
+                try:
+                    result = self.run_pass()
+                except (M2RError, OSError, RuntimeError) as e:  # e.g. the attempt cannot be recorded
+                    log.exception("pass %d failed outside training: %s; watching on", self.passes, e)
+                else:
+                    level = logging.INFO if result.outcome in ("nothing", "published") else logging.WARNING
+                    log.log(level, "pass %d: %s: %s", self.passes, result.outcome, result.reason)
             self.serve_all()
             stop.wait(self.settings.poll_s)
 
