@@ -17,7 +17,7 @@ from m2r.v1 import delivery_pb2, events_pb2
 from services.calibration.artifact import Calibration
 from services.common import wire
 from services.common.config import ServiceConfig
-from services.common.keys import STREAMS, FleetKeys
+from services.common.keys import STREAMS, FleetKeys, check_name
 from services.common.session import demo_publisher, open_session
 from services.master.recorder import EpisodeRecorder
 from services.master.rig import Rig
@@ -46,7 +46,8 @@ class MasterAgent:
     def __init__(self, cfg: ServiceConfig[MasterSettings], rig: Rig, home: Path) -> None:
         self.cfg = cfg
         self.settings = cfg.service
-        self.station = self.settings.station
+        # Checked again here: the station names the spool directory, and a flag may have replaced it.
+        self.station = check_name("station", self.settings.station)
         self.rig = rig
         self.keys = FleetKeys(cfg.common.fleet)
         self.spool = Spool(home / "spool" / self.station, self.settings.spool_max_bytes)
@@ -95,17 +96,19 @@ class MasterAgent:
             log.warning("bad resend query %s: %s", key, e)
             query.reply_err(str(e).encode())
             return
-        payloads = self.spool.read(episode_uid, stream, seqs)
-        for payload in payloads:
+        resent = 0
+        for payload in self.spool.iter_read(episode_uid, stream, seqs):  # read as it is replied
             query.reply(query.key_expr, payload)
+            resent += 1
         self.stats.resend_queries += 1
-        self.stats.messages_resent += len(payloads)
+        self.stats.messages_resent += resent
 
     # -- the recording loop ------------------------------------------------------------------------------
     def run(self, stop: threading.Event, episodes: int | None = None, ack_timeout_s: float = 300.0) -> int:
         """Record `episodes` (None: until the rig runs out or `stop`), then wait for every ack.
 
-        Returns 0 when everything recorded was acknowledged, 1 when some episode was not."""
+        Returns 0 when everything recorded was acknowledged or when stopped (what is unacknowledged stays
+        spooled for the next start), 1 when some episode was not acknowledged in time."""
         zenoh_settings = self.cfg.common.zenoh
         with open_session(zenoh_settings) as session:
             publishers = {
@@ -146,6 +149,9 @@ class MasterAgent:
                 recorder = EpisodeRecorder(
                     self.station, self.spool, publish, self.calibration, episode_uid=uid
                 )
+                # Its seq (the events count) is not one the ingest may already hold: each record is in
+                # the OS before it is published, so a kill loses none that was, and a torn last record
+                # never was. Only a power cut mid-episode could still lose some (just closes are fsynced).
                 closing = recorder.abort(0, "master restarted before the episode ended")
                 log.warning("episode %s was cut short by a master restart: aborted", uid)
             with self._lock:
@@ -163,12 +169,14 @@ class MasterAgent:
 
             threading.Thread(target=stop_rig_when_stopped, daemon=True).start()
         try:
-            for episode in self.rig.episodes():
-                if stop.is_set() or (episodes is not None and self.stats.episodes_recorded >= episodes):
+            rig_episodes = iter(self.rig.episodes())
+            while episodes is None or self.stats.episodes_recorded < episodes:
+                # Asked for only when wanted: the hardware rig's next episode waits for a pedal press.
+                episode = next(rig_episodes, None)
+                if episode is None or stop.is_set():
                     break
                 recorder = EpisodeRecorder(self.station, self.spool, publish, self.calibration)
                 closing = self._record_episode(recorder, episode, stop)
-                self.spool.flush()
                 with self._lock:
                     self._unacked[recorder.episode_uid] = closing
                 self.stats.episodes_recorded += 1
@@ -187,7 +195,7 @@ class MasterAgent:
         t0_real = time.monotonic_ns()
         last_mono = episode.start_mono_ns
         try:
-            for n, sample in enumerate(episode):
+            for sample in episode:
                 if stop.is_set():
                     return recorder.abort(last_mono, "master stopped")
                 # Play simulated or recorded time back at `pace` × real time; hardware is real time already.
@@ -198,8 +206,11 @@ class MasterAgent:
                         time.sleep(delay_s)
                 recorder.record(sample)
                 last_mono = sample.capture_mono_ns
-                if n % 64 == 0:
-                    self.spool.flush()
+            # A stopped hardware rig ends its episode quietly, as if it were complete: it says so in
+            # ended_by, which outranks a stop that came after its operator's end press.
+            ended_by = getattr(episode, "ended_by", None)
+            if ended_by == "stopped" or (ended_by is None and stop.is_set()):
+                return recorder.abort(last_mono, "master stopped")
         except SpoolFullError as e:
             self.stats.spool_full += 1
             log.error("SPOOL FULL, aborting episode %s: %s", recorder.episode_uid, e)
@@ -229,14 +240,16 @@ class MasterAgent:
             while self._unacked and time.monotonic() < deadline and not stop.is_set():
                 self._acked_event.wait(timeout=min(0.5, max(deadline - time.monotonic(), 0.01)))
             missing = sorted(self._unacked)
-        if missing and stop.is_set():
+            timed_out = time.monotonic() >= deadline
+        if missing and stop.is_set() and not timed_out:
+            # A stop (SIGTERM, Ctrl-C) is a normal exit: nothing is lost, the next start carries on.
             log.warning(
                 "stopping with %d episode(s) not yet acknowledged: they stay in the spool and are announced "
                 "again at the next start: %s",
                 len(missing),
                 ", ".join(missing),
             )
-            return 1
+            return 0
         if missing:
             log.error(
                 "%d episode(s) not acknowledged after %.0f s: %s", len(missing), timeout_s, ", ".join(missing)

@@ -58,6 +58,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     s = cfg.service
     s.station = args.station or s.station
+    from services.common.keys import check_name
+
+    try:
+        check_name("station", s.station)
+    except M2RError as e:
+        print(f"m2r master: {e}", file=sys.stderr)
+        return 2
     s.rig = args.rig or s.rig
     s.pace = s.pace if args.pace is None else args.pace
     s.calibration = args.calibration or s.calibration

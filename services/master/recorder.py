@@ -41,7 +41,9 @@ class EpisodeRecorder:
         self.episode_uid = episode_uid or uuid.uuid4().hex
         self.closed = False
 
-    def _emit(self, stream: str, message: Message, capture_mono_ns: int, capture_wall_ns: int) -> bytes:
+    def _emit(
+        self, stream: str, message: Message, capture_mono_ns: int, capture_wall_ns: int, sync: bool = False
+    ) -> bytes:
         h = message.header
         h.station = self.station
         h.episode_uid = self.episode_uid
@@ -50,7 +52,9 @@ class EpisodeRecorder:
         h.capture_mono_ns = capture_mono_ns
         h.capture_wall_ns = capture_wall_ns
         payload = wire.encode(message)
-        self.spool.append(self.episode_uid, stream, payload)  # durable before it is on the wire
+        self.spool.append(self.episode_uid, stream, payload)  # in the OS's hands before it is on the wire
+        if sync:
+            self.spool.sync(self.episode_uid)  # the whole episode on disk before its close is announced
         self.publish(stream, payload)
         return payload
 
@@ -79,7 +83,7 @@ class EpisodeRecorder:
 
     def _close(self, event: events_pb2.EpisodeEvent, mono_ns: int) -> bytes:
         self.closed = True
-        return self._emit("events", event, mono_ns, wall_ns())
+        return self._emit("events", event, mono_ns, wall_ns(), sync=True)
 
     def _extent(self) -> list[events_pb2.StreamCount]:
         """Every stream's count so far, the closing event included (it is the events stream's last)."""

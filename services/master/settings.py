@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from services.common.config import limits
+from services.common.errors import ConfigError
+from services.common.keys import KeySpaceError, check_name
 from services.master.rigs.hardware.settings import HardwareSettings
 
 
@@ -38,3 +40,10 @@ class MasterSettings:
     pace: float = field(default=1.0, metadata=limits(min=0.0, max=100.0))
     # The hardware rig's devices (`[master.hardware]`, services/master/rigs/hardware/settings.py).
     hardware: HardwareSettings = field(default_factory=HardwareSettings)
+
+    def __post_init__(self) -> None:
+        # The station is a key chunk and the name of its spool directory: ".." would be M2R_HOME itself.
+        try:
+            check_name("station", self.station)
+        except KeySpaceError as e:
+            raise ConfigError(f"master.station: {e}") from None

@@ -3,20 +3,33 @@
 Layout: <root>/<episode_uid>/<stream>.log, records of [u32 little-endian length][payload bytes], in seq
 order (seq i is the i-th record). A crash can leave a torn last record; reopening ignores it. An episode
 that reached its end has a `<stream>.log` for events whose last record is the end (or abort) event.
+
+Each record is handed to the OS as it is appended, before it is published, so a killed master's spool
+holds everything it published; an episode's files are fsynced when it closes (`sync`).
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import struct
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from services.common.errors import M2RError
 
 log = logging.getLogger(__name__)
 _LEN = struct.Struct("<I")
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 class SpoolFullError(M2RError):
@@ -51,20 +64,15 @@ class _StreamLog:
         self.offsets.append(self.size)
         self.file.write(_LEN.pack(len(payload)))
         self.file.write(payload)
+        # Into the OS before the caller publishes it, so a killed master keeps all it put on the wire.
+        # Measured: ~3 µs an append with the flush, ~1 µs more than without; at a station's 730 messages/s
+        # (stereo 60 kB) 2.2 ms a second instead of 1.3-1.9, a fraction of a percent of one core.
+        self.file.flush()
         self.size += _LEN.size + len(payload)
         return len(self.offsets) - 1
 
-    def read_many(self, seqs: list[int]) -> list[bytes]:
-        """The records at `seqs` that exist, in the order asked."""
-        self.file.flush()
-        out = []
-        with open(self.path, "rb") as f:
-            for seq in seqs:
-                if 0 <= seq < len(self.offsets):
-                    f.seek(self.offsets[seq])
-                    (n,) = _LEN.unpack(f.read(_LEN.size))
-                    out.append(f.read(n))
-        return out
+    def sync(self) -> None:
+        os.fsync(self.file.fileno())
 
     def close(self) -> None:
         self.file.close()
@@ -108,27 +116,43 @@ class Spool:
                 streams[stream] = _StreamLog(self.root / episode_uid / f"{stream}.log")
             return streams[stream].append(payload)
 
-    def flush(self) -> None:
+    def sync(self, episode_uid: str) -> None:
+        """fsync the episode's files and directory, so that its close also survives a power cut."""
         with self._lock:
-            for streams in self._episodes.values():
-                for s in streams.values():
-                    s.file.flush()
+            streams = list(self._episodes.get(episode_uid, {}).values())
+            for s in streams:
+                s.sync()
+        if streams:  # and the directory entries that name them
+            _fsync_dir(self.root / episode_uid)
+            _fsync_dir(self.root)
 
     def count(self, episode_uid: str, stream: str) -> int:
         with self._lock:
             s = self._episodes.get(episode_uid, {}).get(stream)
             return len(s.offsets) if s else 0
 
-    def read(self, episode_uid: str, stream: str, seqs: list[int]) -> list[bytes]:
-        """The stored bytes of each requested seq that the spool has (others are skipped)."""
+    def iter_read(self, episode_uid: str, stream: str, seqs: list[int]) -> Iterator[bytes]:
+        """The stored bytes of each requested seq that the spool has (others are skipped), one at a time.
+
+        Only the offsets are taken under the lock: a long resend must not hold up the recorder. The file
+        is opened then too, so an ack deleting the episode meanwhile leaves the read intact."""
         with self._lock:
             s = self._episodes.get(episode_uid, {}).get(stream)
-            return s.read_many(seqs) if s else []
+            if s is None:
+                return
+            offsets = [s.offsets[seq] for seq in seqs if 0 <= seq < len(s.offsets)]
+            f = open(s.path, "rb")  # noqa: SIM115 - closed below, once the lock is released
+        with f:
+            for offset in offsets:
+                f.seek(offset)
+                (n,) = _LEN.unpack(f.read(_LEN.size))
+                yield f.read(n)
+
+    def read(self, episode_uid: str, stream: str, seqs: list[int]) -> list[bytes]:
+        return list(self.iter_read(episode_uid, stream, seqs))
 
     def last(self, episode_uid: str, stream: str) -> bytes | None:
-        with self._lock:
-            s = self._episodes.get(episode_uid, {}).get(stream)
-            found = s.read_many([len(s.offsets) - 1]) if s else []
+        found = self.read(episode_uid, stream, [self.count(episode_uid, stream) - 1])
         return found[0] if found else None
 
     def delete(self, episode_uid: str) -> bool:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from m2r.v1 import delivery_pb2, events_pb2
 from services.common import wire
 from services.common.config import CommonConfig, ServiceConfig, ZenohSettings
+from services.common.errors import ConfigError, M2RError
 from services.common.keys import FleetKeys
 from services.common.session import open_session
 from services.master.agent import MasterAgent
@@ -131,3 +133,45 @@ def test_a_restarted_master_aborts_the_episode_it_was_cut_from(router, tmp_path:
     extent = {wire.STREAM_NAME[c.stream]: c.count for c in abort.abort.streams}
     assert extent["joints"] == 5 and extent["events"] == 1
     assert Spool(tmp_path / "spool" / "st-1", 1 << 20).episodes() == []
+
+
+def run_in_thread(
+    agent: MasterAgent, stop: threading.Event, episodes: int | None
+) -> tuple[threading.Thread, list]:
+    result: list[int] = []
+    runner = threading.Thread(target=lambda: result.append(agent.run(stop, episodes, 30.0)))
+    runner.start()
+    return runner, result
+
+
+def closing_event(home: Path, uid: str) -> events_pb2.EpisodeEvent:
+    return events_pb2.EpisodeEvent.FromString(Spool(home / "spool" / "st-1", 1 << 30).last(uid, "events"))
+
+
+def test_a_stop_in_continuous_mode_is_a_normal_exit(router, tmp_path: Path) -> None:
+    stop = threading.Event()
+    with open_session(ZenohSettings(connect=[router.endpoint])) as session:
+        FakeIngest(session, ack=False)
+        agent = MasterAgent(config(router), SyntheticRig(episodes=10, duration_s=30.0), tmp_path)
+        runner, result = run_in_thread(agent, stop, None)
+        assert wait_until(lambda: any(agent.spool.count(u, "wrench") for u in agent.spool.episodes()))
+        stop.set()  # what the SIGTERM handler does, mid-episode
+        runner.join(timeout=20)
+    assert result == [0]
+    (uid,) = Spool(tmp_path / "spool" / "st-1", 1 << 30).episodes()  # aborted, spooled for the next start
+    assert closing_event(tmp_path, uid).WhichOneof("kind") == "abort"
+
+
+def test_a_station_name_that_is_no_key_chunk_is_refused_before_the_spool_is_opened(tmp_path: Path) -> None:
+    log = tmp_path / "logs" / "router.log"
+    log.parent.mkdir()
+    log.write_bytes(b"\xff\xff\xff\x7f a log line, not a spool record\n")
+    with pytest.raises(ConfigError, match="station"):
+        MasterSettings(station="..")
+    settings = MasterSettings()
+    settings.station = ".."  # as a --station flag sets it, after the settings were built
+    cfg = ServiceConfig(CommonConfig(fleet="t"), settings)
+    with pytest.raises(M2RError, match="station"):
+        MasterAgent(cfg, SyntheticRig(episodes=0), tmp_path)
+    assert log.read_bytes().endswith(b"not a spool record\n")
+    assert not (tmp_path / "spool").exists()

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 import simplejpeg
 
 from m2r.v1 import events_pb2, joints_pb2, stereo_pb2
@@ -76,3 +78,38 @@ def test_a_configured_calibration_is_applied_and_its_version_recorded(tmp_path: 
     calibrated = matrix_from_pose_msg(joints.left.calibrated_tip)
     np.testing.assert_allclose(calibrated[:3, 3] - fk[:3, 3], [0, 0, 0.015], atol=1e-9)
     assert joints.left.calibration_version == "cal-7"
+
+
+def test_what_is_published_is_in_the_spool_file_first_and_the_close_is_fsynced(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    synced: list[str] = []
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    spool = Spool(tmp_path, 1 << 26)
+    on_disk_before_publish: list[bool] = []
+    synced_before_close: list[bool] = []
+
+    def publish(stream: str, payload: bytes) -> None:
+        # A file object of our own sees only what reached the OS: what a kill -9 would leave.
+        log = (tmp_path / recorder.episode_uid / f"{stream}.log").read_bytes()
+        on_disk_before_publish.append(log.endswith(payload))
+        if recorder.closed:
+            synced_before_close.append(str(tmp_path / recorder.episode_uid / "events.log") in synced)
+
+    recorder = EpisodeRecorder("st-1", spool, publish)
+    rig = SyntheticRig(episodes=1, duration_s=0.2)
+    episode = next(iter(rig.episodes()))
+    recorder.start(episode.info, rig.name, rig.rates_hz, episode.start_mono_ns)
+    for sample in episode:
+        recorder.record(sample)
+    assert not synced  # no fsync per message: only at the episode's close
+    recorder.abort(episode.start_mono_ns + 10**9, "test")
+    assert len(on_disk_before_publish) > 100 and all(on_disk_before_publish)
+    assert synced_before_close == [True]
+    assert str(tmp_path / recorder.episode_uid / "wrench.log") in synced

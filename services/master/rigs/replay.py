@@ -6,11 +6,31 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+from mcap.reader import make_reader
+
 from m2r.v1 import events_pb2
 from services.common import wire
-from services.common.errors import M2RError
-from services.ingest.shard_reader import read_shard
+from services.common.errors import M2RError, WireError
+from services.ingest.shard_reader import READ_ERRORS, read_shard
 from services.master.rig import EpisodeInfo, Sample
+
+
+class ShardReadError(M2RError):
+    """A shard given to the replay rig that cannot be read: torn, damaged, or not an MCAP file."""
+
+    def __init__(self, path: Path, cause: Exception) -> None:
+        why = f"{type(cause).__name__}: {cause}" if str(cause) else type(cause).__name__
+        super().__init__(f"shard {path} cannot be read (torn, damaged or not a shard?): {why}")
+
+
+def check_shard(path: Path) -> None:
+    """Read the shard's summary, which a torn file or one that is no MCAP at all lacks (a cheap check:
+    the chunks themselves are checked as the episode is read)."""
+    try:
+        with open(path, "rb") as f:
+            make_reader(f).get_summary()
+    except (*READ_ERRORS, OSError) as e:
+        raise ShardReadError(path, e) from None
 
 
 class ReplayEpisode:
@@ -30,13 +50,15 @@ class ReplayEpisode:
         """Every stream's messages as received (stereo frames whole), in capture order as MCAP plays them."""
         try:
             contents = read_shard(self.path)
+            messages = [
+                (stream, wire.decode(wire.STREAM_MESSAGES[stream], payload))
+                for stream, items in contents.messages.items()
+                for _, payload in items
+            ]
         except FileNotFoundError:
             raise M2RError(f"shard {self.path} does not exist") from None
-        messages = [
-            (stream, wire.decode(wire.STREAM_MESSAGES[stream], payload))
-            for stream, items in contents.messages.items()
-            for _, payload in items
-        ]
+        except (*READ_ERRORS, WireError, OSError) as e:
+            raise ShardReadError(self.path, e) from None
         messages.sort(key=lambda item: item[1].header.capture_wall_ns)  # the shard's log_time
         return messages
 
@@ -63,6 +85,8 @@ class ReplayRig:
         missing = [str(p) for p in self.paths if not p.exists()]
         if missing:
             raise M2RError(f"shard(s) not found: {', '.join(missing)}")
+        for path in self.paths:  # here, before the agent opens its Zenoh session
+            check_shard(path)
 
     @property
     def rates_hz(self) -> dict[str, float]:
