@@ -181,6 +181,7 @@ class TrialResult:
     repeat: int = 0  # TrialStart.repeat
     handed_over: bool = True  # every subtask before the hand-over succeeded (always, without one)
     physics_warnings: dict[str, int] = field(default_factory=dict)  # MuJoCo's, non-zero counters only
+    grip_held_steps: int = 0  # steps whose arm held still as it gripped (services.robot.transitions)
 
 
 @dataclass
@@ -286,6 +287,7 @@ def run_trial(
         repeat=start.repeat,
         handed_over=handed_over,
         physics_warnings=warnings,
+        grip_held_steps=result.grip_held_steps,
     ), result
 
 

@@ -15,9 +15,11 @@ One control step, in order:
                  net; GraspCap: the classifier picks the global or local net each step; Rotate: the force
                  net on the F/T rows (ablations route otherwise, see trainer.policy_spec)
     command      target = state7 + Δ (services.kinematics.state.apply_action7) for the acting arm, the other
-                 arm holds; a NaN/inf or wrong-shape Δ → hold ("invalid_action"); a step whose inference
-                 outlasted stall_periods control periods on the robot's clock → hold ("stalled_policy");
-                 robot.act clamps the rest (services.robot.safety)
+                 arm holds; while the acting gripper's fingers are stopped by the object in a grasp
+                 subtask, only its gripper Δ (transitions.holds_still: the arm holds still as it grips,
+                 counted in grip_held_steps); a NaN/inf or wrong-shape Δ → hold ("invalid_action"); a
+                 step whose inference outlasted stall_periods control periods on the robot's clock →
+                 hold ("stalled_policy"); robot.act clamps the rest (services.robot.safety)
     pacing       with a wall period: the next step starts on the monotonic clock's next period boundary
                  (an overrun is counted and the schedule restarts); without: as fast as the robot steps
                  (the twin in evaluation; its clock is simulated time)
@@ -39,7 +41,14 @@ import numpy as np
 from services.kinematics.state import apply_action7
 from services.robot import safety
 from services.robot.robot import ARMS, EYES, Command, Observation, Robot, Sent
-from services.robot.transitions import ACTING_ARM, SUBTASKS, SubtaskTracker, Transition, TransitionRule
+from services.robot.transitions import (
+    ACTING_ARM,
+    SUBTASKS,
+    SubtaskTracker,
+    Transition,
+    TransitionRule,
+    holds_still,
+)
 
 log = logging.getLogger("m2r.robot.runtime")
 
@@ -141,6 +150,7 @@ class EpisodeResult:
     overruns: int
     inference_subtasks: list[str] = field(default_factory=list)  # the subtask of each inference_ms
     step_subtasks: list[str] = field(default_factory=list)  # the subtask of each step_ms
+    grip_held_steps: int = 0  # steps whose arm held still while its gripper gripped (transitions.grip_hold)
 
 
 class WrenchInput:
@@ -269,7 +279,7 @@ class PolicyRuntime:
         tracker = SubtaskTracker(self.rule, self.period_s)
         inference, inference_subtasks, step_times, step_subtasks = [], [], [], []
         holds: dict[str, int] = {}
-        overruns = 0
+        overruns = grip_held = 0
         outcome = "done"
         self.mode, self.subtask = "running", tracker.subtask
         next_ns = time.monotonic_ns()
@@ -335,8 +345,11 @@ class PolicyRuntime:
                 elif late:
                     sent = robot.hold("stalled_policy")
                 else:
-                    target = apply_action7(obs.state7[arm], action.action7)
-                    sent = robot.act(Command({arm: target}))
+                    delta = action.action7
+                    if holds_still(subtask, obs.state7[arm][6], obs.gripper_gap_m[arm], self.rule):
+                        delta = np.concatenate([np.zeros(6), delta[6:]])  # grip without pushing
+                        grip_held += 1
+                    sent = robot.act(Command({arm: apply_action7(obs.state7[arm], delta)}))
             if sent.held:
                 self._note_hold(holds, sent.hold_reason)
                 self.mode, self.hold_reason = "holding", sent.hold_reason
@@ -370,6 +383,7 @@ class PolicyRuntime:
             step_subtasks=step_subtasks,
             holds=holds,
             overruns=overruns,
+            grip_held_steps=grip_held,
         )
 
     @staticmethod

@@ -86,22 +86,28 @@ class TransitionSettings:
     settle_m: float = field(default=0.0008, metadata=limits(min=1e-5, max=0.01))
     hold_steps: int = field(default=3, metadata=limits(min=1, max=100))
     rotate_done_deg: float = field(default=115.0, metadata=limits(min=1.0, max=720.0))
+    # The grasp subtasks whose arm holds still while its fingers touch the object ([] for none).
+    grip_hold: list[str] = field(default_factory=lambda: ["GraspBottle", "GraspCap"])
 
     def rule(self):
         from services.robot.transitions import TransitionRule
 
-        return TransitionRule(
-            budget_s={
-                "GraspBottle": self.grasp_bottle_budget_s,
-                "GraspCap": self.grasp_cap_budget_s,
-                "Rotate": self.rotate_budget_s,
-            },
-            squeeze_m=self.squeeze_m,
-            min_object_m=self.min_object_m,
-            settle_m=self.settle_m,
-            hold_steps=self.hold_steps,
-            rotate_done_rad=math.radians(self.rotate_done_deg),
-        )
+        try:
+            return TransitionRule(
+                budget_s={
+                    "GraspBottle": self.grasp_bottle_budget_s,
+                    "GraspCap": self.grasp_cap_budget_s,
+                    "Rotate": self.rotate_budget_s,
+                },
+                squeeze_m=self.squeeze_m,
+                min_object_m=self.min_object_m,
+                settle_m=self.settle_m,
+                hold_steps=self.hold_steps,
+                rotate_done_rad=math.radians(self.rotate_done_deg),
+                grip_hold=tuple(self.grip_hold),
+            )
+        except ValueError as e:
+            raise ConfigError(f"robot.transitions: {e}") from None
 
 
 @dataclass

@@ -16,6 +16,15 @@ from its own sensors, with the same signals on the twin and the UR5 (no simulato
                           counter-clockwise seen from above, which is a negative turn about tool z).
   timeout                 a subtask that runs past its time budget ends the episode (a failure).
 
+While it grasps, the arm holds still (`grip_hold`): in the subtasks listed there, a step whose acting
+gripper is `blocked` (its fingers touch the object: the measured opening at least `squeeze_m` above the
+command and at least `min_object_m`) sends the policy's gripper command with the arm's pose left where
+it is (services.robot.runtime). The demonstrator stops before it closes its hand; a policy that closes
+while still moving (it learnt approach and closing as one motion) would push the bottle over with the
+fingers on it. GraspBottle alone (`m2r eval --until GraspBottle`, 50 trials from the bottle region,
+three versions trained on the same demonstrations split three ways): 82, 52 and 68 % without it, 90,
+82 and 92 % with it (bottles tilted: 8, 14 and 8 of 50 against 4, 7 and 0; README).
+
 The rule is a pure function of consecutive observations (SubtaskTracker.update), tested on its own.
 """
 
@@ -36,6 +45,7 @@ SUBTASK_ENUM: dict[str, int] = {
     "Rotate": events_pb2.Subtask.SUBTASK_ROTATE,
 }
 ACTING_ARM: dict[str, str] = {"GraspBottle": "right", "GraspCap": "left", "Rotate": "left"}
+GRASP_SUBTASKS: tuple[str, ...] = ("GraspBottle", "GraspCap")  # the subtasks that end with a grasp
 DONE = "done"
 
 
@@ -54,6 +64,7 @@ class TransitionRule:
     # it asks for more (the twin, the scripted demonstrator's trajectories: 100° ended 1 in 6 too early).
     rotate_done_rad: float = math.radians(115.0)
     open_sign: float = -1.0
+    grip_hold: tuple[str, ...] = GRASP_SUBTASKS  # the subtasks whose arm holds still while it grips
 
     def __post_init__(self) -> None:
         missing = set(SUBTASKS) - set(self.budget_s)
@@ -61,6 +72,8 @@ class TransitionRule:
             raise ValueError(f"time budgets missing for {sorted(missing)}")
         if self.hold_steps < 1:
             raise ValueError("hold_steps must be at least 1")
+        if not set(self.grip_hold) <= set(GRASP_SUBTASKS):
+            raise ValueError(f"grip_hold: only {', '.join(GRASP_SUBTASKS)} end with a grasp")
 
 
 @dataclass(frozen=True)
@@ -71,12 +84,22 @@ class Transition:
     at_s: float  # time into the episode
 
 
+def gripper_blocked(command_m: float, gap_m: float, rule: TransitionRule) -> bool:
+    """The gripper's fingers are stopped by an object short of their command (see the module docstring)."""
+    return gap_m >= rule.min_object_m and gap_m - command_m >= rule.squeeze_m
+
+
 def gripper_grasped(
     command_m: float, gap_m: float, previous_gap_m: float | None, rule: TransitionRule
 ) -> bool:
-    """The gripper holds an object (see the module docstring)."""
+    """The gripper holds an object: blocked, and its opening has settled (see the module docstring)."""
     settled = previous_gap_m is not None and abs(gap_m - previous_gap_m) <= rule.settle_m
-    return settled and gap_m >= rule.min_object_m and gap_m - command_m >= rule.squeeze_m
+    return settled and gripper_blocked(command_m, gap_m, rule)
+
+
+def holds_still(subtask: str, command_m: float, gap_m: float, rule: TransitionRule) -> bool:
+    """Whether the acting arm keeps its pose this step, only its gripper following the policy (grip_hold)."""
+    return subtask in rule.grip_hold and gripper_blocked(command_m, gap_m, rule)
 
 
 def tool_z_turn_rad(rpy_from: np.ndarray, rpy_to: np.ndarray) -> float:
@@ -124,7 +147,7 @@ class SubtaskTracker:
             self.rotated_rad += rule.open_sign * tool_z_turn_rad(prev[1], state7["left"][3:6])
         self._previous = ({a: float(g) for a, g in gap_m.items()}, np.array(state7["left"][3:6]))
 
-        if self.subtask in ("GraspBottle", "GraspCap") and self.grasped_steps >= rule.hold_steps:
+        if self.subtask in GRASP_SUBTASKS and self.grasped_steps >= rule.hold_steps:
             return self._advance("grasped")
         if self.subtask == "Rotate" and self.rotated_rad >= rule.rotate_done_rad:
             return self._advance("rotated")

@@ -84,6 +84,16 @@ def test_bad_robot_settings_are_named(tmp_path: Path, text: str, named: str) -> 
         load_service_config(path, "robot", RobotSettings).service.safety.limits()
 
 
+def test_the_subtasks_that_hold_still_while_gripping_come_from_the_config(tmp_path: Path) -> None:
+    path = tmp_path / "robot.toml"
+    path.write_text("[robot.transitions]\ngrip_hold = ['GraspCap']\n")
+    rule = load_service_config(path, "robot", RobotSettings).service.transitions.rule()
+    assert rule.grip_hold == ("GraspCap",)
+    path.write_text("[robot.transitions]\ngrip_hold = ['Rotate']\n")  # turning the cap moves as it grips
+    with pytest.raises(ConfigError, match=r"robot\.transitions: grip_hold"):
+        load_service_config(path, "robot", RobotSettings).service.transitions.rule()
+
+
 def test_a_bad_config_exits_2(home: Path) -> None:
     proc = robot_process(home, config="[robot]\ncontrol_hz = 0\n")
     out, _ = proc.communicate(timeout=60)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ from services.robot.transitions import (
     SubtaskTracker,
     TransitionRule,
     gripper_grasped,
+    holds_still,
     tool_z_turn_rad,
 )
 from tests.robot.fakes import KinematicRobot, scripted_policy
@@ -133,6 +135,60 @@ def test_the_runtime_switches_subtasks_and_arms_by_the_rule() -> None:
     assert len(result.inference_ms) == result.steps and all(ms >= 0 for ms in result.inference_ms)
     assert result.inference_subtasks == subtasks  # each inference time with the subtask it acted in
     assert robot.interventions.total() == 0
+
+
+@pytest.mark.parametrize(
+    ("subtask", "command", "gap", "still"),
+    [
+        ("GraspBottle", 0.060, 0.068, True),  # the fingers on the bottle, closing further: no pushing
+        ("GraspBottle", 0.070, 0.070, False),  # still closing in the air: the approach goes on
+        ("GraspCap", 0.020, 0.030, True),
+        ("GraspCap", 0.000, 0.002, False),  # closed on nothing: free to move and try again
+        ("Rotate", 0.020, 0.030, False),  # turning the cap is moving while gripping
+    ],
+)
+def test_the_arm_holds_still_while_its_fingers_grip_in_a_grasp_subtask(subtask, command, gap, still):
+    assert holds_still(subtask, command, gap, RULE) is still
+    assert not holds_still(subtask, command, gap, TransitionRule(grip_hold=()))
+
+
+def test_only_grasp_subtasks_can_hold_still_while_gripping() -> None:
+    with pytest.raises(ValueError, match="grip_hold"):
+        TransitionRule(grip_hold=("Rotate",))
+
+
+def reach_and_close(subtask: str, state7: np.ndarray, step: int) -> np.ndarray:
+    """A policy that, like a net that learnt approach and closing as one motion, keeps moving down 5 mm a
+    step while it closes the acting gripper 10 mm a step."""
+    return np.array([0.0, 0.0, -0.005, 0.0, 0.0, 0.0, -0.01])
+
+
+@pytest.mark.parametrize("grip_hold", [("GraspBottle", "GraspCap"), ()])
+def test_a_policy_closing_on_the_bottle_while_moving_grips_it_without_pushing(grip_hold) -> None:
+    robot = KinematicRobot(object_width_m={"right": 0.068, "left": 0.0})
+    rule = TransitionRule(grip_hold=grip_hold)
+    steps = []
+    with robot:
+        robot.begin_episode(0)
+        result = PolicyRuntime(robot, scripted_policy(reach_and_close), rule=rule, max_steps=6).run_episode(
+            on_step=steps.append
+        )
+    z = [s.sent.target7["right"][2] for s in steps if s.subtask == "GraspBottle"]
+    grip = [s.sent.target7["right"][6] for s in steps if s.subtask == "GraspBottle"]
+    touching = [
+        s.observation.gripper_gap_m["right"] - s.observation.state7["right"][6] >= RULE.squeeze_m
+        for s in steps
+        if s.subtask == "GraspBottle"
+    ]
+    assert any(touching) and not all(touching)  # it closed in the air first, then on the bottle
+    first = touching.index(True)
+    assert first >= 2 and all(b < a for a, b in itertools.pairwise(z[:first]))  # it moves in the air
+    assert all(b < a for a, b in itertools.pairwise(grip))  # the gripper follows the policy
+    if grip_hold:
+        assert np.allclose(z[first:], z[first - 1], atol=1e-6)  # held where it was when they touched
+        assert result.grip_held_steps == len(z) - first
+    else:
+        assert z[-1] < z[first] - 0.004 and result.grip_held_steps == 0  # pushing on
 
 
 def test_nan_actions_hold_and_are_counted() -> None:
