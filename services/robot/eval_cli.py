@@ -66,6 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(diagnosis, twin only)",
     )
     parser.add_argument(
+        "--starts",
+        choices=("validation", "region"),
+        default="validation",
+        help="where trials start: the version's validation episodes' starts (the paper's way; a version "
+        "without them draws from the region), or seeded draws from the bottle region, the same for every "
+        "version (to compare versions trained on different splits)",
+    )
+    parser.add_argument(
         "--from",
         dest="handoff",
         choices=SUBTASK_NAMES,
@@ -176,7 +184,7 @@ def _run(args: argparse.Namespace) -> int:
         handoff=args.handoff,
         gaze=args.gaze,
     )
-    starts = E.trial_starts(mv, home, args.bottle, args.trials, args.seed)
+    starts = E.trial_starts(mv, home, args.bottle, args.trials, args.seed, source=args.starts)
     with tqdm(total=len(starts), desc=f"eval {version} bottle {args.bottle}", file=sys.stderr) as bar:
         evaluation = E.evaluate(loaded, config, starts, progress=lambda _t: bar.update())
     if args.ceiling:

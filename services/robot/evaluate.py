@@ -119,8 +119,15 @@ def validation_starts(model_version, home: Path, bottle: str) -> list[TrialStart
     ]
 
 
-def trial_starts(model_version, home: Path, bottle: str, trials: int, seed: int) -> list[TrialStart]:
-    starts = validation_starts(model_version, home, bottle) if model_version is not None else []
+def trial_starts(
+    model_version, home: Path, bottle: str, trials: int, seed: int, *, source: str = "validation"
+) -> list[TrialStart]:
+    """`trials` starts: the version's validation starts (`source` "validation"; region draws when it has
+    none), or seeded draws from the bottle region ("region": the same for any version at this seed)."""
+    if source not in ("validation", "region"):
+        raise ValueError(f"trial starts come from 'validation' or 'region', not {source!r}")
+    use_validation = source == "validation" and model_version is not None
+    starts = validation_starts(model_version, home, bottle) if use_validation else []
     if not starts:
         return [TrialStart(EVAL_SEED_BASE + seed * 100_000 + i, "region") for i in range(trials)]
     rng = np.random.default_rng([seed, 6])

@@ -133,6 +133,12 @@ def test_trials_start_from_the_policys_validation_episodes(home: Path) -> None:
         assert start.repeat == [s.episode_uid for s in twice[:k]].count(start.episode_uid)
     assert sorted(s.repeat for s in twice) == [0] * len(val) + [1] * len(val)
     assert E.trial_starts(mv, home, "B", 2, seed=0)[0].source == "region"  # no validation episode of B
+    # --starts region: the same draws whatever the version, to compare versions of different splits
+    region = E.trial_starts(mv, home, "A", 6, seed=0, source="region")
+    assert {s.source for s in region} == {"region"}
+    assert region == E.trial_starts(None, home, "A", 6, seed=0) != E.trial_starts(None, home, "A", 6, seed=1)
+    with pytest.raises(ValueError, match=r"validation.*region"):
+        E.trial_starts(mv, home, "A", 6, seed=0, source="train")
     # a version trained with another --seed lists its own validation episodes: those, not seed 0's
     own = split_episodes(uids, 0.1, 7)[1]
     assert set(own) != set(val)
