@@ -24,7 +24,8 @@ trainer.networks.action_mixture; ours): a regression averaged "turn on" and "let
 profile may also have a subtask's nets predict the gripper's opening to command instead of its Δ
 (`gripper_targets`), or the offset to the subtask's last pose, or to the pose `goal_horizon_s` ahead,
 instead of the pose's Δ (`pose_targets`, followed at most `goal_step_m` a step); both trainer.action_target,
-ours; none does: measured in the README. The cpu and smoke
+ours, measured in the README: the cpu profile's Rotate nets predict the opening (the fingers slipped on
+the cap with the Δ), no profile uses pose targets. The cpu and smoke
 profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 A profile may train a subtask's networks K times from K seeds and have the robot act on the mean of the
@@ -244,8 +245,12 @@ PROFILES: dict[str, Profile] = {
         action_components=(("Rotate", 5),),
         # GraspCap keeps the paper's gripper Δ: from the hand-over, 50 trials, scored with the grasp's
         # height check, Δ / opening to command (trainer.action_target) on the same split: 8/17 (120
-        # demonstrations), 10/10 (120, --seed 1), 22/8 (240): the spread between runs, not the target
-        gripper_targets=(),
+        # demonstrations), 10/10 (120, --seed 1), 22/8 (240): the spread between runs, not the target.
+        # Rotate's force net predicts the opening to command: from the hand-over (`m2r eval --from
+        # Rotate`), the wide-open recording, Δ against opening: 35/46 against 46/46 (split of seed 1),
+        # 11/50 against 44/50 (seed 0); with the Δ the fingers slipped round the cap while the net
+        # deepened its squeeze a step at a time
+        gripper_targets=("Rotate",),
         # GraspCap from the demonstration's hand-over, 50 trials, 120 demonstrations, the same split:
         # 9/50 on plain views, 30/50 with the arms painted out (trainer.dataset.arm_mask; both scored before
         # the height check). GraspBottle (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked
