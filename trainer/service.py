@@ -289,10 +289,10 @@ def serve(
 
     import torch
 
-    from trainer.train_cli import _threads
+    from services.common.cli_args import torch_threads
 
     s = cfg.service
-    torch.set_num_threads(s.threads or _threads(0))
+    torch.set_num_threads(torch_threads(s.threads))
     stop = stop or threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():

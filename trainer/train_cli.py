@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
+
+from services.common.cli_args import thread_count, torch_threads
 
 SUBTASK_CHOICES = ("all", "GraspBottle", "GraspCap", "Rotate")
 ABLATION_CHOICES = ("none", "no-force", "no-da", "no-gaze")
@@ -47,18 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="global/local labels: sim ground truth else label files (auto), only one of them",
     )
     parser.add_argument(
-        "--threads", type=int, default=0, help="torch threads per process (0: cores/processes)"
+        "--threads", type=thread_count, default=0, help="torch threads per process (0: cores/processes)"
     )
     parser.add_argument("--keep-checkpoints", action="store_true", help="keep M2R_HOME/runs/<run> afterwards")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-
-
-def _threads(requested: int) -> int:
-    if requested > 0:
-        return requested
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    return max(1, (os.cpu_count() or 1) // world)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     if args.epochs is not None and args.epochs < 1:
         print("m2r train: --epochs must be at least 1", file=sys.stderr)
         return 2
-    torch.set_num_threads(_threads(args.threads))
+    torch.set_num_threads(torch_threads(args.threads))
     home = (args.data or m2r_home()).resolve()
     request = TrainRequest(
         home=home,

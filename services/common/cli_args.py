@@ -1,14 +1,36 @@
-"""Flags every service shares (`--config`, `--connect`) and how they combine with the config file."""
+"""Flags every service shares (`--config`, `--connect`) and how they combine with the config file, and the
+`--threads` of the commands that run torch."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 from typing import TypeVar
 
 T = TypeVar("T")
+
+
+def thread_count(text: str) -> int:
+    """argparse type of --threads: a count of torch threads, 0 for one per core (torch_threads)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n}: must be >= 0 (0: one per core)")
+    return n
+
+
+def torch_threads(requested: int) -> int:
+    """The torch threads for --threads `requested`: itself, or for 0 the cores shared among the
+    processes of a distributed run (WORLD_SIZE)."""
+    if requested > 0:
+        return requested
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return max(1, (os.cpu_count() or 1) // world)
 
 
 def add_service_arguments(

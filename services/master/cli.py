@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
     from services.common.cli_args import load_service_config
     from services.common.errors import M2RError
+    from services.common.keys import check_name
     from services.common.paths import m2r_home
     from services.master.agent import MasterAgent
     from services.master.rigs import make_rig
@@ -58,9 +59,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     s = cfg.service
     s.station = args.station or s.station
-    from services.common.keys import check_name
-
-    try:
+    try:  # a --station replaces what MasterSettings checked: it names the spool directory
         check_name("station", s.station)
     except M2RError as e:
         print(f"m2r master: {e}", file=sys.stderr)

@@ -21,6 +21,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from services.common.cli_args import thread_count, torch_threads
+
 ABLATIONS = ("none", "no-force", "no-da", "no-gaze")
 SUBTASK_NAMES = (
     "GraspBottle",
@@ -45,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--config", type=Path, metavar="FILE", help="TOML config ([robot] safety, transitions)"
     )
     parser.add_argument(
-        "--threads", type=threads_arg, default=1, help="torch threads (default 1; 0: one per core)"
+        "--threads", type=thread_count, default=1, help="torch threads (default 1; 0: one per core)"
     )
     parser.add_argument(
         "--max-seconds", type=positive_seconds, help="cap every subtask's time budget (s, more than 0)"
@@ -84,17 +86,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def threads_arg(text: str) -> int:
-    """--threads: a count of torch threads, 0 for one per core (as `m2r train --threads 0`)."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"{n}: must be >= 0 (0: one per core)")
-    return n
-
-
 def positive_seconds(text: str) -> float:
     try:
         x = float(text)
@@ -108,9 +99,7 @@ def positive_seconds(text: str) -> float:
 def set_torch_threads(requested: int) -> None:
     import torch
 
-    from trainer.train_cli import _threads
-
-    torch.set_num_threads(_threads(requested))
+    torch.set_num_threads(torch_threads(requested))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,7 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.robot.eval_cli import load_selected_version, run_guarded, set_torch_threads, threads_arg
+from services.common.cli_args import thread_count
+from services.robot.eval_cli import load_selected_version, run_guarded, set_torch_threads
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--markdown", type=Path, metavar="FILE", help="write the table")
     parser.add_argument("--home", type=Path, help="data directory (default: $M2R_HOME, else ./var)")
     parser.add_argument(
-        "--threads", type=threads_arg, default=1, help="torch threads (default 1; 0: one per core)"
+        "--threads", type=thread_count, default=1, help="torch threads (default 1; 0: one per core)"
     )
 
 

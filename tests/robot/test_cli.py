@@ -107,6 +107,7 @@ def test_a_bad_config_exits_2(home: Path) -> None:
         (["eval", "--policy", "1", "--json", "e.json", "--max-seconds", "0"], "--max-seconds"),
         (["eval", "--policy", "1", "--json", "e.json", "--max-seconds", "-2.5"], "--max-seconds"),
         (["gap", "--policy", "1", "--threads", "-1"], "--threads"),
+        (["train", "--threads", "-1"], "--threads"),  # the same --threads type (services.common.cli_args)
     ],
 )
 def test_bad_eval_and_gap_flags_are_usage_errors_that_name_the_flag(argv, flag, capsys) -> None:
@@ -122,14 +123,14 @@ def test_threads_0_means_one_per_core_as_for_m2r_train(command, home: Path, tmp_
     import torch
 
     from services.cli.main import main
-    from trainer.train_cli import _threads
+    from services.common.cli_args import torch_threads
 
     smoke_version(home)
     extra = ["--json", str(tmp_path / "e.json")] if command == "eval" else []
     try:
         # gets as far as the version (none such): the threads were set, not a torch traceback
         assert main([command, "--home", str(home), "--policy", "v0009", "--threads", "0", *extra]) == 2
-        assert torch.get_num_threads() == _threads(0)
+        assert torch.get_num_threads() == torch_threads(0)
     finally:
         torch.set_num_threads(1)
     assert "has no version v0009" in capsys.readouterr().err
