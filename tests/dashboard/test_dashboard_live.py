@@ -89,7 +89,9 @@ def test_save_records_every_station_and_skips_bad_payloads(router, tmp_path: Pat
         assert wait_until(lambda: fleet.published["stereo"] >= 20, timeout_s=20)
         fleet.put_raw("station-1", "wrench", b"\x0a\xff\xff\xff not protobuf")  # undecodable
         fleet.put_raw("station-1", "gaze", b"", schema="m2r.v1.Wrench")  # wrong schema
-        assert wait_until(lambda: fleet.published["stereo"] >= 40, timeout_s=20)  # good traffic goes on
+        # good traffic goes on; 24 frames a station published, so that a frame still in flight when the
+        # dashboard stops does not fail the check of 20 recorded below
+        assert wait_until(lambda: fleet.published["stereo"] >= 48, timeout_s=20)
     rc, text = dash.stop(signal.SIGTERM)
     assert rc == 0, text
     assert "undecodable 1" in text and "wrong_schema 1" in text, text
