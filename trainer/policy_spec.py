@@ -21,11 +21,10 @@ from typing import Literal
 from torch import nn
 
 from services.common.errors import ConfigError
+from services.common.task import ABLATIONS, ACTING_ARM, SUBTASKS
 from trainer.networks import build_network
 from trainer.profiles import Profile
 
-SUBTASKS: tuple[str, ...] = ("GraspBottle", "GraspCap", "Rotate")
-ABLATIONS: tuple[str, ...] = ("none", "no-force", "no-da", "no-gaze")
 ROLE_KINDS: dict[str, str] = {
     "gaze": "gaze_mdn",
     "global": "global_action",
@@ -40,7 +39,7 @@ ROLE_KINDS: dict[str, str] = {
 STATE_READERS = frozenset({"global", "no_gaze"})
 Route = Literal["global", "dual", "force", "no_gaze"]
 StepSubset = Literal["all", "global", "local"]
-ARMS: dict[str, str] = {"GraspBottle": "right", "GraspCap": "left", "Rotate": "left"}
+ARMS = ACTING_ARM  # the arm each subtask's networks act with
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,9 @@ import sys
 from pathlib import Path
 
 from services.common.cli_args import thread_count, torch_threads
+from services.common.task import ABLATIONS, SUBTASKS
 
-SUBTASK_CHOICES = ("all", "GraspBottle", "GraspCap", "Rotate")
-ABLATION_CHOICES = ("none", "no-force", "no-da", "no-gaze")
+SUBTASK_CHOICES = ("all", *SUBTASKS)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--subtask", choices=SUBTASK_CHOICES, default="all", help="default all")
     parser.add_argument("--profile", choices=("paper", "cpu", "smoke"), default="cpu", help="default cpu")
-    parser.add_argument("--ablation", choices=ABLATION_CHOICES, default="none", help="default none")
+    parser.add_argument("--ablation", choices=ABLATIONS, default="none", help="default none")
     parser.add_argument("--epochs", type=int, help="override the profile's epochs")
     parser.add_argument("--policy", default="bottle-cap", help="registry policy name (default bottle-cap)")
     parser.add_argument(
@@ -64,7 +64,6 @@ def run(args: argparse.Namespace) -> int:
     from services.common.paths import m2r_home
     from trainer import dist
     from trainer.jobs import TrainRequest, metric_rows, publish_outcome, run_training
-    from trainer.policy_spec import SUBTASKS
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.epochs is not None and args.epochs < 1:

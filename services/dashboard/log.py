@@ -23,6 +23,7 @@ import rerun as rr
 
 from m2r.v1 import events_pb2, gaze_pb2, ingest_pb2, joints_pb2, stereo_pb2, wrench_pb2
 from services.common.errors import WireError
+from services.common.task import SUBTASKS, WIRE_NAMES
 
 TIMELINE_WALL = "capture_wall"
 TIMELINE_MONO = "capture_mono"
@@ -43,11 +44,8 @@ GAZE_RADIUS_PX = 5.0
 MOCAP_COLOUR = (40, 200, 90)
 
 JPEG_SOI = b"\xff\xd8"
-SUBTASK_NAMES = {
-    events_pb2.Subtask.SUBTASK_UNSPECIFIED: "-",
-    events_pb2.Subtask.SUBTASK_GRASP_BOTTLE: "GraspBottle",
-    events_pb2.Subtask.SUBTASK_GRASP_CAP: "GraspCap",
-    events_pb2.Subtask.SUBTASK_ROTATE: "Rotate",
+SUBTASK_NAMES = {events_pb2.Subtask.SUBTASK_UNSPECIFIED: "-"} | {
+    events_pb2.Subtask.Value(WIRE_NAMES[s]): s for s in SUBTASKS
 }
 
 

@@ -22,13 +22,7 @@ import sys
 from pathlib import Path
 
 from services.common.cli_args import thread_count, torch_threads
-
-ABLATIONS = ("none", "no-force", "no-da", "no-gaze")
-SUBTASK_NAMES = (
-    "GraspBottle",
-    "GraspCap",
-    "Rotate",
-)  # services.robot.transitions.SUBTASKS, without importing it
+from services.common.task import ABLATIONS, SUBTASKS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,8 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--until",
-        choices=SUBTASK_NAMES,
-        default=SUBTASK_NAMES[-1],
+        choices=SUBTASKS,
+        default=SUBTASKS[-1],
         help="end each trial when this subtask ends and score only up to it (e.g. a version trained with "
         "`m2r train --subtask GraspBottle`); default: the whole task",
     )
@@ -78,8 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--from",
         dest="handoff",
-        choices=SUBTASK_NAMES,
-        default=SUBTASK_NAMES[0],
+        choices=SUBTASKS,
+        default=SUBTASKS[0],
         help="the policy acts from this subtask on; before it each trial's demonstration drives the robot "
         "through the same runtime, and success counts from it (scores one subtask's networks on their "
         "own, e.g. a version trained with `m2r train --subtask Rotate`)",

@@ -32,14 +32,13 @@ from services.kinematics.fk import fk_tip
 from services.kinematics.state import STATE7_NAMES, state7_from_tip
 from services.robot import safety
 from services.robot.safety import InterventionCounter, SafetyLimits
+from trainer import batch as K
 
 log = logging.getLogger("m2r.robot")
 
 ARMS: tuple[str, ...] = ("left", "right")
 EYES: tuple[str, ...] = ("left", "right")
-WRENCH_CHANNELS: tuple[str, ...] = tuple(
-    f"{arm}_{axis}" for arm in ARMS for axis in ("fx_n", "fy_n", "fz_n", "tx_nm", "ty_nm", "tz_nm")
-)
+WRENCH_CHANNELS: tuple[str, ...] = K.WRENCH_CHANNELS
 GLOBAL_VIEW_PX = 256  # the paper's global view, per eye
 
 

@@ -36,16 +36,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from m2r.v1 import events_pb2
+from services.common.task import ACTING_ARM, GRASP_SUBTASKS, SUBTASKS, WIRE_NAMES
 from services.kinematics.rotations import matrix_from_rpy, rotvec_from_matrix
 
-SUBTASKS: tuple[str, ...] = ("GraspBottle", "GraspCap", "Rotate")
-SUBTASK_ENUM: dict[str, int] = {
-    "GraspBottle": events_pb2.Subtask.SUBTASK_GRASP_BOTTLE,
-    "GraspCap": events_pb2.Subtask.SUBTASK_GRASP_CAP,
-    "Rotate": events_pb2.Subtask.SUBTASK_ROTATE,
-}
-ACTING_ARM: dict[str, str] = {"GraspBottle": "right", "GraspCap": "left", "Rotate": "left"}
-GRASP_SUBTASKS: tuple[str, ...] = ("GraspBottle", "GraspCap")  # the subtasks that end with a grasp
+SUBTASK_ENUM: dict[str, int] = {s: events_pb2.Subtask.Value(WIRE_NAMES[s]) for s in SUBTASKS}
 DONE = "done"
 
 

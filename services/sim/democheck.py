@@ -10,13 +10,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from services.common.task import SUBTASKS
 from services.sim.calibration_session import calibrate
 from services.sim.demonstrator import DemoConfig
 from services.sim.detectors import TaskOutcome
 from services.sim.recording import record
 from services.sim.replay import TwinReplayer
 from services.sim.rig import RigConfig, SimRig
-from services.sim.samples import SUBTASKS
 
 SEED_STRIDE = 100_000
 

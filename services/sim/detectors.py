@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.sim.samples import SUBTASKS
+from services.common.task import SUBTASKS
 from services.sim.world import SimWorld
 
 

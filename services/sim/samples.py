@@ -14,8 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SUBTASKS = ("GraspBottle", "GraspCap", "Rotate")
-
 
 @dataclass(frozen=True)
 class JointSample:

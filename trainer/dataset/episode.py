@@ -29,6 +29,7 @@ from m2r.v1 import events_pb2
 from services.common import wire
 from services.common.errors import M2RError, WireError
 from services.common.pose_msg import matrix_from_pose_msg
+from services.common.task import SUBTASKS, WIRE_NAMES
 from services.kinematics.errors import KinematicsInputError
 from services.kinematics.state import state7_from_tip
 from trainer import batch as K
@@ -40,11 +41,7 @@ log = logging.getLogger("m2r.trainer.dataset")
 CACHE_FORMAT = "m2r.episode-cache/4"
 CACHE_DIR = "cache"
 ARMS = ("left", "right")  # index 0 / 1 of EpisodeStreams.state7
-SUBTASK_NAMES: dict[int, str] = {
-    events_pb2.Subtask.SUBTASK_GRASP_BOTTLE: "GraspBottle",
-    events_pb2.Subtask.SUBTASK_GRASP_CAP: "GraspCap",
-    events_pb2.Subtask.SUBTASK_ROTATE: "Rotate",
-}
+SUBTASK_NAMES: dict[int, str] = {events_pb2.Subtask.Value(WIRE_NAMES[s]): s for s in SUBTASKS}
 NO_TRUTH = -1  # EpisodeStreams.local_truth where a joint sample carries no sim_truth
 
 

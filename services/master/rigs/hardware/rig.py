@@ -22,6 +22,8 @@ from collections import Counter
 from collections.abc import Iterator
 
 from m2r.v1 import events_pb2
+from services.common.task import SUBTASKS as TASK_SUBTASKS
+from services.common.task import WIRE_NAMES
 from services.master.rig import EpisodeInfo, Sample
 from services.master.rigs.hardware.encoders import EncoderSource
 from services.master.rigs.hardware.force_torque import ForceTorqueSource
@@ -36,7 +38,7 @@ from services.master.settings import MasterSettings
 log = logging.getLogger("m2r.master.hardware")
 
 Subtask = events_pb2.Subtask
-SUBTASKS = (Subtask.SUBTASK_GRASP_BOTTLE, Subtask.SUBTASK_GRASP_CAP, Subtask.SUBTASK_ROTATE)
+SUBTASKS = tuple(Subtask.Value(WIRE_NAMES[s]) for s in TASK_SUBTASKS)  # in the task's order
 
 
 def boundary(subtask: int, press: PedalPress) -> Sample:
