@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from services.common.errors import ConfigError
 from trainer import batch as K
 from trainer import dist
 from trainer.action_target import ActionTarget
@@ -36,6 +37,7 @@ from trainer.pipeline import TrainedPolicy, publish_policy, train_policy
 from trainer.policy_spec import SUBTASKS, SubtaskSpec, subtask_spec
 from trainer.profiles import Profile, get_profile
 from trainer.registry import aliases, signing, store
+from trainer.twin_select import SCRATCH_POLICY, TwinScorer, candidate_profile, select_candidates
 
 log = logging.getLogger("m2r.trainer.jobs")
 
@@ -58,6 +60,11 @@ class TrainRequest:
     episodes: list[str] | None = None  # only these uids (None: every committed episode)
     keep_checkpoints: bool = False
     progress: bool = True
+    # trainer.twin_select: train every subtask's networks this many times (seeds seed + 1000·m) and keep
+    # the set that succeeds most often in the twin from the hand-over of `select_trials` training episodes
+    candidates: int = 1
+    select_trials: int = 20
+    candidates_for: tuple[str, ...] = ()  # the subtasks trained as candidates (empty: all of `subtasks`)
 
 
 @dataclass
@@ -135,8 +142,16 @@ def run_training(request: TrainRequest) -> TrainOutcome:
     home = Path(request.home)
     overrides = {"epochs": request.epochs} if request.epochs is not None else {}
     profile = get_profile(request.profile, **overrides)
+    chosen = tuple(s for s in request.subtasks if s in (request.candidates_for or request.subtasks))
+    if request.candidates > 1 and not chosen:
+        raise ConfigError(f"none of {', '.join(request.candidates_for)} is trained here")
+    training_profile = candidate_profile(profile, chosen, request.candidates)
     specs = [subtask_spec(s, request.ablation) for s in request.subtasks]
     env = dist.init()
+    if request.candidates > 1 and env.world_size > 1:
+        raise ConfigError("candidates are chosen in one process; run without torchrun")
+    if request.candidates > 1 and request.init_from:
+        raise ConfigError("candidates train from scratch; fine-tuning (init_from) trains one set")
     parent = None
     if request.init_from:
         parent = load_parent(home, request.policy, request.init_from, profile, specs)
@@ -166,13 +181,22 @@ def run_training(request: TrainRequest) -> TrainOutcome:
     run_dir = home / RUNS_DIR / f"{request.policy}-{run_key(request, corpus, parent)}"
     trained = train_policy(
         corpus.subtask_data(),
-        profile,
+        training_profile,
         ablation=request.ablation,
         seed=request.seed,
         checkpoint_root=run_dir,
         init_from=parent.weights if parent else None,
         progress=request.progress,
     )
+    if request.candidates > 1:
+        scorer = TwinScorer(
+            corpus,
+            run_dir / SCRATCH_POLICY,
+            trials=request.select_trials,
+            seed=request.seed,
+            progress=request.progress,
+        )
+        trained = select_candidates(trained, profile, request.candidates, scorer, chosen)
     baselines = baseline_metrics(trained.specs, corpus.subtask_data(), trained.networks)
     metrics = {**trained.metrics, **baselines}
     trained.metrics = metrics
@@ -200,6 +224,8 @@ def metric_rows(metrics: dict[str, float]) -> list[dict]:
     rows: dict[str, dict] = {}
     for key, value in metrics.items():
         name, _, metric = key.partition("/")
+        if name.endswith(".select"):  # the candidates' counts (trainer.twin_select), not a network
+            continue
         rows.setdefault(name, {"network": name})[metric] = value
     out = []
     for name, row in rows.items():

@@ -21,7 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-from services.common.cli_args import thread_count, torch_threads
+from services.common.cli_args import positive_count, thread_count, torch_threads
 from services.common.task import ABLATIONS, SUBTASKS
 
 SUBTASK_CHOICES = ("all", *SUBTASKS)
@@ -49,6 +49,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--threads", type=thread_count, default=0, help="torch threads per process (0: cores/processes)"
+    )
+    parser.add_argument(
+        "--candidates",
+        type=positive_count,
+        default=1,
+        metavar="K",
+        help="train each subtask's networks K times (seeds seed + 1000·m) and keep the set that succeeds "
+        "most often in the twin from training episodes' hand-overs (default 1: no choice)",
+    )
+    parser.add_argument(
+        "--candidates-for",
+        nargs="+",
+        choices=SUBTASKS,
+        default=(),
+        metavar="SUBTASK",
+        help="with --candidates: only these subtasks (default: every one trained)",
+    )
+    parser.add_argument(
+        "--select-trials",
+        type=positive_count,
+        default=20,
+        metavar="N",
+        help="with --candidates: twin trials per candidate and subtask (default 20)",
     )
     parser.add_argument("--keep-checkpoints", action="store_true", help="keep M2R_HOME/runs/<run> afterwards")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -84,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
         init_from=args.init_from,
         keep_checkpoints=args.keep_checkpoints,
         progress=not args.no_progress and not args.json,
+        candidates=args.candidates,
+        select_trials=args.select_trials,
+        candidates_for=tuple(args.candidates_for),
     )
     env = dist.init()
     try:
@@ -131,6 +157,12 @@ def _report(outcome, path: Path, world_size: int, as_json: bool, metric_rows) ->
     )
     for s, n in data["steps"].items():
         print(f"    {s:<12} {n['train']:>6} train steps {n['val']:>6} val steps")
+    for s, counts in selection_counts(outcome.metrics).items():
+        kept = int(outcome.metrics[f"{s}.select/kept"])
+        print(
+            f"  {s}: candidates' successes in the twin {counts} of {outcome.request.select_trials}, "
+            f"kept {kept}"
+        )
     print(f"  {'network':<22} {'split':<5} {'loss':>10} {'zero-motion':>12} {'mean-action':>12}  other")
     for r in rows:
         # a mixture's loss is its NLL: its mse is what compares with the zero-motion and mean-action columns
@@ -140,6 +172,16 @@ def _report(outcome, path: Path, world_size: int, as_json: bool, metric_rows) ->
         mean = f"{r['mean_action_loss']:.4g}" if "mean_action_loss" in r else "-"
         loss = f"{r['loss']:.4g}" if r.get("loss") is not None else "-"
         print(f"  {r['network']:<22} {r['split']:<5} {loss:>10} {zero:>12} {mean:>12}  {other}")
+
+
+def selection_counts(metrics: dict[str, float]) -> dict[str, list[int]]:
+    """subtask → each candidate's successes in the twin (trainer.twin_select), for the subtasks chosen."""
+    out: dict[str, dict[int, int]] = {}
+    for key, value in metrics.items():
+        name, _, metric = key.partition("/")
+        if name.endswith(".select") and metric.startswith("successes_"):
+            out.setdefault(name[: -len(".select")], {})[int(metric.rpartition("_")[2])] = int(value)
+    return {s: [c[m] for m in sorted(c)] for s, c in out.items()}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,5 +1,5 @@
 """Flags every service shares (`--config`, `--connect`) and how they combine with the config file, and the
-`--threads` of the commands that run torch."""
+`--threads` of the commands that run torch, and counts that must be positive."""
 
 from __future__ import annotations
 
@@ -13,15 +13,24 @@ from typing import TypeVar
 T = TypeVar("T")
 
 
-def thread_count(text: str) -> int:
-    """argparse type of --threads: a count of torch threads, 0 for one per core (torch_threads)."""
+def _count(text: str, minimum: int, note: str = "") -> int:
     try:
         n = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"{n}: must be >= 0 (0: one per core)")
+    if n < minimum:
+        raise argparse.ArgumentTypeError(f"{n}: must be >= {minimum}{note}")
     return n
+
+
+def thread_count(text: str) -> int:
+    """argparse type of --threads: a count of torch threads, 0 for one per core (torch_threads)."""
+    return _count(text, 0, " (0: one per core)")
+
+
+def positive_count(text: str) -> int:
+    """argparse type of a count that must be at least 1 (--candidates, --select-trials)."""
+    return _count(text, 1)
 
 
 def torch_threads(requested: int) -> int:

@@ -86,7 +86,9 @@ def reason_category(reason: str) -> str:
 @dataclass(frozen=True)
 class TrialStart:
     seed: int
-    source: str  # "validation" (a validation episode's start) or "region" (a seeded draw)
+    # "validation" (a validation episode's start), "region" (a seeded draw) or "training" (a training
+    # episode's: trainer.twin_select chooses among candidates on those)
+    source: str
     episode_uid: str = ""
     repeat: int = 0  # how many trials used this start before (TwinRobot.repeat: another arm start, noise)
 

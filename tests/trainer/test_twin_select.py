@@ -1,0 +1,114 @@
+"""Candidates chosen in the twin (trainer.twin_select): per subtask the set with the most successes is
+kept, named as a single set's; `m2r train --candidates` runs them in the twin from training episodes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from services.cli.main import main as m2r_main
+from services.common.errors import ConfigError
+from tests.trainer.conftest import POLICY, copy_home
+from tests.trainer.test_pipeline import SMOKE, data
+from trainer.pipeline import train_policy
+from trainer.registry import signing, store
+from trainer.twin_select import candidate_profile, select_candidates
+
+
+def test_each_subtask_keeps_its_best_candidate_the_lowest_on_a_tie() -> None:
+    subtasks = {s: d for s, d in data(0).items() if s in ("GraspBottle", "GraspCap")}
+    trained = train_policy(subtasks, candidate_profile(SMOKE, subtasks, 3), epochs=1, progress=False)
+    scores = {"GraspBottle": [2, 5, 5], "GraspCap": [4, 1, 3]}
+    calls: list[tuple[str, str]] = []
+
+    def score(one, subtask: str) -> int:
+        # the candidate arrives as a single set: member 0's names, that member's weights
+        member = len([c for c in calls if c[0] == subtask])
+        calls.append((subtask, member))
+        local = "global" if subtask == "GraspBottle" else "local"
+        name = f"{subtask}.{local}" + ("" if member == 0 else f".{member}")
+        source = trained.networks[name].state_dict()
+        assert all(
+            torch.equal(v, source[k]) for k, v in one.networks[f"{subtask}.{local}"].state_dict().items()
+        )
+        assert set(one.networks) == {
+            n for n in trained.networks if n.startswith(subtask) and n.count(".") == 1
+        }
+        return scores[subtask][member]
+
+    chosen = select_candidates(trained, SMOKE, 3, score)
+    assert len(calls) == 6
+    assert set(chosen.networks) == {n for n in trained.networks if n.count(".") == 1}  # no members left
+    for subtask, kept in (("GraspBottle", 1), ("GraspCap", 0)):
+        assert chosen.metrics[f"{subtask}.select/kept"] == kept
+        assert [chosen.metrics[f"{subtask}.select/successes_{m}"] for m in range(3)] == scores[subtask]
+        role = "global" if subtask == "GraspBottle" else "local"
+        source = trained.networks[f"{subtask}.{role}" + ("" if kept == 0 else f".{kept}")]
+        assert chosen.networks[f"{subtask}.{role}"] is source
+        assert (
+            chosen.metrics[f"{subtask}.{role}/best_epoch"]
+            == trained.metrics[f"{subtask}.{role}" + ("" if kept == 0 else f".{kept}") + "/best_epoch"]
+        )
+    assert chosen.profile is SMOKE
+
+
+def test_only_the_named_subtasks_are_chosen_the_others_keep_their_one_set() -> None:
+    subtasks = {s: d for s, d in data(1).items() if s in ("GraspBottle", "Rotate")}
+    trained = train_policy(subtasks, candidate_profile(SMOKE, ("Rotate",), 2), epochs=1, progress=False)
+    assert "Rotate.force.1" in trained.networks and "GraspBottle.global.1" not in trained.networks
+    scored: list[str] = []
+
+    def score(one, subtask: str) -> int:
+        scored.append(subtask)
+        return len(scored)  # the second candidate does better
+
+    chosen = select_candidates(trained, SMOKE, 2, score, ("Rotate",))
+    assert scored == ["Rotate", "Rotate"]
+    assert chosen.networks["Rotate.force"] is trained.networks["Rotate.force.1"]
+    assert chosen.networks["GraspBottle.global"] is trained.networks["GraspBottle.global"]
+    assert "GraspBottle.select/kept" not in chosen.metrics and chosen.metrics["Rotate.select/kept"] == 1
+
+
+def test_candidates_are_refused_where_they_cannot_be_chosen() -> None:
+    with pytest.raises(ConfigError, match="at least 1"):
+        candidate_profile(SMOKE, ("GraspCap",), 0)
+    ensemble = candidate_profile(SMOKE, ("GraspCap",), 2)
+    with pytest.raises(ConfigError, match="ensemble"):
+        candidate_profile(ensemble, ("GraspCap",), 2)
+    assert candidate_profile(SMOKE, ("GraspCap",), 1) is SMOKE
+
+
+def test_m2r_train_candidates_runs_them_in_the_twin_and_publishes_the_kept_set(
+    recorded_home: Path, tmp_path: Path, capsys
+) -> None:
+    home = copy_home(recorded_home, tmp_path / "home")
+    args = ["train", "--data", str(home), "--profile", "smoke", "--subtask", "GraspBottle", "--epochs", "1"]
+    args += ["--threads", "1", "--no-progress", "--candidates", "2", "--select-trials", "2"]
+    assert m2r_main(args) == 0
+    out = capsys.readouterr().out
+    assert "GraspBottle: candidates' successes in the twin [" in out and "of 2, kept" in out, out
+    loaded = store.load_version(home / "models" / POLICY / "v0001", signing.trusted_keys(home / "keys"))
+    assert loaded.network_names == ["GraspBottle.gaze", "GraspBottle.global"]
+    assert "members" not in loaded.config["subtasks"]["GraspBottle"]
+    counts = [loaded.metrics[f"GraspBottle.select/successes_{m}"] for m in range(2)]
+    assert all(0 <= c <= 2 for c in counts)
+    assert loaded.metrics["GraspBottle.select/kept"] == (1 if counts[1] > counts[0] else 0)
+    # the candidates' scratch versions went with the run's checkpoints
+    assert not (home / "runs").exists() or not any((home / "runs").iterdir())
+    assert store.list_versions(store.models_root(home), POLICY) == ["v0001"]
+
+
+def test_m2r_train_refuses_bad_candidate_counts(tmp_path: Path, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        m2r_main(["train", "--data", str(tmp_path), "--candidates", "0"])
+    assert exit_.value.code == 2 and "--candidates" in capsys.readouterr().err
+
+
+def test_m2r_train_refuses_candidates_it_cannot_train_or_choose(tmp_path: Path, capsys) -> None:
+    base = ["train", "--data", str(tmp_path), "--profile", "smoke", "--no-progress", "--candidates", "2"]
+    assert m2r_main([*base, "--subtask", "GraspBottle", "--candidates-for", "Rotate"]) == 1
+    assert "none of Rotate is trained here" in capsys.readouterr().err
+    assert m2r_main([*base, "--init-from", "latest"]) == 1
+    assert "fine-tuning" in capsys.readouterr().err

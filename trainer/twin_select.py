@@ -1,0 +1,151 @@
+"""Candidates chosen in the twin: train a subtask's networks K times from K seeds and keep the set that
+does best in closed loop (ours, not the paper's; `m2r train --candidates K`).
+
+Why: runs of one recipe on one recording spread more than recipes differ, and open loop cannot tell
+them apart (README, "Evaluation"): GraspCap alone from the demonstration's hand-over, the wide-open
+recording, 50 trials, gave 4/50 and 26/50 on one split at training seeds 0 and 1, and 11/50 and 50/50
+on another, while their validation losses were alike. What separates them happens in the closed loop,
+where each step starts from the last one's error, so the twin is the place to choose.
+
+How: the candidates are trained as an ensemble's members (trainer.pipeline: member m at seed + 1000·m,
+on the same split and normalisation). Each candidate's networks are written as a version into a scratch
+registry under the run's directory, loaded as the robot loads a version, and run from the demonstration's
+hand-over of `trials` *training* episodes (services.robot.evaluate, the robot's default transition rule
+and limits), one subtask at a time, so the validation episodes stay untouched for `m2r eval`. Per
+subtask the candidate with the most successes is kept (the lowest seed on a tie) and written as the
+version's only set; the metrics record every candidate's count ("<subtask>.select/successes_<m>").
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from trainer.pipeline import TrainedPolicy, publish_policy
+from trainer.profiles import Profile
+
+log = logging.getLogger("m2r.trainer.twin_select")
+
+SCRATCH_POLICY = "candidates"
+
+# (the trained policy, its candidate set for `subtask` as member 0, the subtask) → successes
+Scorer = Callable[[TrainedPolicy, str], int]
+
+
+def candidate_profile(profile: Profile, subtasks, candidates: int) -> Profile:
+    """The profile that trains `candidates` members of each of `subtasks`' networks."""
+    from services.common.errors import ConfigError
+
+    if candidates < 1:
+        raise ConfigError(f"--candidates must be at least 1, got {candidates}")
+    if profile.ensemble and candidates > 1:
+        raise ConfigError(f"profile {profile.name!r} trains an ensemble; candidates would replace it")
+    return replace(profile, ensemble=tuple((s, candidates) for s in subtasks)) if candidates > 1 else profile
+
+
+def candidate(trained: TrainedPolicy, subtask: str, member: int, profile: Profile) -> TrainedPolicy:
+    """`subtask`'s networks of one member, named as a single set's, with their metrics."""
+    spec = next(s for s in trained.specs if s.subtask == subtask)
+    names = {spec.network_name(role, member): spec.network_name(role) for role in spec.roles}
+    networks = {new: trained.networks[old] for old, new in names.items()}
+    results = {new: trained.results[old] for old, new in names.items()}
+    metrics = {}
+    for key, value in trained.metrics.items():
+        net, _, metric = key.partition("/")
+        if net in names:
+            metrics[f"{names[net]}/{metric}"] = value
+    return TrainedPolicy(profile, [spec], networks, results, metrics)
+
+
+def select_candidates(
+    trained: TrainedPolicy, profile: Profile, candidates: int, score: Scorer, subtasks=None
+) -> TrainedPolicy:
+    """One set of networks per subtask: for `subtasks` (None: all) the candidate `score` rates highest
+    (the lowest member on a tie), for the others their only set. `profile` is the profile without the
+    candidates' ensemble (what the version records)."""
+    if candidates == 1:
+        return trained
+    networks, results, metrics = {}, {}, {}
+    for spec in trained.specs:
+        if subtasks is not None and spec.subtask not in subtasks:
+            kept = candidate(trained, spec.subtask, 0, profile)
+            networks |= kept.networks
+            results |= kept.results
+            metrics |= kept.metrics
+            continue
+        counts = []
+        for member in range(candidates):
+            one = candidate(trained, spec.subtask, member, profile)
+            counts.append(int(score(one, spec.subtask)))
+            metrics[f"{spec.subtask}.select/successes_{member}"] = float(counts[-1])
+        best = int(np.argmax(counts))
+        log.info("%s: candidates' successes %s, kept %d", spec.subtask, counts, best)
+        kept = candidate(trained, spec.subtask, best, profile)
+        networks |= kept.networks
+        results |= kept.results
+        metrics |= kept.metrics
+        metrics[f"{spec.subtask}.select/kept"] = float(best)
+    return TrainedPolicy(profile, trained.specs, networks, results, metrics)
+
+
+class TwinScorer:
+    """Scores a candidate by running its subtask in the twin from the demonstration's hand-over of
+    `trials` training episodes (seeded pick; every episode once before any twice)."""
+
+    def __init__(self, corpus, scratch: Path, *, trials: int, seed: int, progress: bool = True) -> None:
+        from services.common.errors import ConfigError
+
+        if trials < 1:
+            raise ConfigError(f"--select-trials must be at least 1, got {trials}")
+        records = [corpus.episodes[u] for u in corpus.train_uids if corpus.episodes[u].seed is not None]
+        if not records:
+            raise ConfigError("choosing candidates in the twin needs training episodes with simulator seeds")
+        self.bottle = Counter(r.bottle.upper() for r in records).most_common(1)[0][0]
+        records = [r for r in records if r.bottle.upper() == self.bottle]
+        rng = np.random.default_rng([seed, 17])
+        picks: list[int] = []
+        while len(picks) < trials:
+            picks.extend(int(i) for i in rng.permutation(len(records)))
+        self.episodes = [(int(records[i].seed), records[i].episode_uid) for i in picks[:trials]]
+        self.corpus, self.scratch, self.seed, self.progress = corpus, Path(scratch), seed, progress
+
+    def __call__(self, one: TrainedPolicy, subtask: str) -> int:
+        from tqdm import tqdm
+
+        from services.robot import evaluate as E
+        from services.robot.runtime import LoadedPolicy
+        from services.robot.settings import RobotSettings
+        from trainer.registry import signing, store
+
+        path = publish_policy(
+            one,
+            self.scratch,
+            SCRATCH_POLICY,
+            normalization=self.corpus.normalization.to_dict(),
+            provenance=self.corpus.provenance(),
+        )
+        mv = store.load_version(path, signing.trusted_keys(self.scratch / "keys"))
+        loaded = LoadedPolicy.from_model_version(mv, subtasks=(subtask,))
+        settings = RobotSettings()
+        config = E.EvalConfig(
+            bottle=self.bottle,
+            seed=self.seed,
+            rule=settings.transitions.rule(),
+            control_hz=settings.control_hz,
+            limits=settings.safety.limits(),
+            until=subtask,
+            handoff=subtask,
+        )
+        starts = []
+        for seed, uid in self.episodes:
+            starts.append(E.TrialStart(seed, "training", uid, repeat=sum(s.seed == seed for s in starts)))
+        with tqdm(
+            total=len(starts), desc=f"{subtask} {mv.version} in the twin", disable=not self.progress
+        ) as bar:
+            evaluation = E.evaluate(loaded, config, starts, progress=lambda _t: bar.update())
+        return sum(t.handed_over and t.success.get(subtask, False) for t in evaluation.trials)
