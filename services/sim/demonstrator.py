@@ -5,13 +5,13 @@ the cap through the left F/T sensor:
 
 - GraspBottle (right hand): a curved approach towards the bottle's side, a stop short of it with a small
   aiming error, a correction, the push in, a firm squeeze.
-- GraspCap (left hand): the fingers opened to the cap's width plus 1 cm (or fully: `cap_open_wide`),
-  over the cap from above, a stop 3 cm above it with a small error, a correction,
-  the descent, which drifts sideways (`cap_drift_m`) until a stop just above the cap
-  (`cap_check_height_m`), a last look and line-up, the rest of the descent with a few millimetres of
-  clearance per finger, a light squeeze. The drift gives the recordings states beside the cap at its
-  height with the movement that corrects them, the states a learned policy that misses by a few
-  millimetres finds itself in.
+- GraspCap (left hand): the fingers opened fully (`cap_open_wide`; off: the cap's width plus 1 cm), over
+  the cap from above, a stop 3 cm above it with a small error, a correction, the descent with the fingers
+  still open (`cap_open_until_grasp`; off: pre-closed to a few millimetres of clearance per finger), which
+  drifts sideways (`cap_drift_m`) until a stop just above the cap (`cap_check_height_m`), a last look and
+  line-up, the rest of the descent, the closing at the grasp, a light squeeze. The drift gives the
+  recordings states beside the cap at its height with the movement that corrects them, the states a
+  learned policy that misses by a few millimetres finds itself in.
 - Rotate: wrist strokes about the bottle axis with regrasps until the cap is open. With F/T adaptation on,
   the squeeze grows with the torque felt about the tool axis, the stroke slows under high torque, and the
   next stroke starts with the squeeze that worked; off, the squeeze stays at its light start value.
@@ -46,10 +46,10 @@ class DemoConfig:
     cap_drift_m: float = 0.005  # std of the sideways drift of the descent before that look (0: none)
     # GraspCap: the fingers stay as open as for the approach down to the grasp, so they close only there
     # (False: they pre-close to the descent's width 3 cm above the cap, a closing a policy learns to copy)
-    cap_open_until_grasp: bool = False
+    cap_open_until_grasp: bool = True
     # GraspCap: the fingers open fully for the approach (with cap_open_until_grasp, down to the grasp), as
     # a person reaching for something small opens the hand wide; False: the cap's width plus 1 cm
-    cap_open_wide: bool = False
+    cap_open_wide: bool = True
     bottle_approach_deg: float = 35.0  # right hand's approach azimuth (world), ± jitter below
     bottle_approach_jitter_deg: float = 8.0
     bottle_squeeze_n: float = 20.0

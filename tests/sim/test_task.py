@@ -193,10 +193,12 @@ def _cap_closings_mm(config: DemoConfig, seed: int) -> tuple[list[float], dict]:
 def test_with_the_fingers_open_until_the_grasp_the_cap_descent_closes_them_only_at_the_cap() -> None:
     """The pre-close 3 cm above the cap is a closing far from it in the recordings; without it every closing
     of GraspCap happens with the fingertips at the cap, and the demonstrator still grasps it."""
-    open_, outcome = _cap_closings_mm(DemoConfig(cap_open_until_grasp=True), SEED_DRIFT)
+    open_, outcome = _cap_closings_mm(DemoConfig(cap_open_until_grasp=True, cap_open_wide=False), SEED_DRIFT)
     assert outcome.cumulative()["GraspCap"], outcome.reason
     assert open_ and max(open_) < 8.0
-    pre_closed, outcome = _cap_closings_mm(DemoConfig(cap_open_until_grasp=False), SEED_DRIFT)
+    pre_closed, outcome = _cap_closings_mm(
+        DemoConfig(cap_open_until_grasp=False, cap_open_wide=False), SEED_DRIFT
+    )
     assert outcome.cumulative()["GraspCap"], outcome.reason
     assert max(pre_closed) > 20.0
 
@@ -216,6 +218,8 @@ def test_with_a_wide_open_hand_the_fingers_come_down_on_the_cap_fully_open_and_s
     )
     assert outcome.cumulative()["Rotate"], outcome.reason
     assert wide and min(wide) > 1e3 * GRIPPER_OPEN_MAX_M - 1.0
-    narrow, outcome = _cap_descent_openings_mm(DemoConfig(cap_open_until_grasp=True), SEED_DRIFT)
+    narrow, outcome = _cap_descent_openings_mm(
+        DemoConfig(cap_open_until_grasp=True, cap_open_wide=False), SEED_DRIFT
+    )
     assert outcome.cumulative()["Rotate"], outcome.reason
     assert narrow and max(narrow) < 60.0  # the cap's width (30 mm) plus the clearance and 1 cm
