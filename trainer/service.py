@@ -209,14 +209,15 @@ class TrainerService:
             init_from=latest if finetune else "",
             episodes=uids,
             progress=False,
+            # candidates train from scratch (trainer.jobs refuses them with init_from)
+            candidates=1 if finetune else s.candidates,
+            select_trials=s.select_trials,
+            candidates_for=tuple(s.candidates_for),
         )
-        log.info(
-            "%d new episodes: training %s on %d (%s)",
-            len(new),
-            s.profile,
-            len(uids),
-            f"fine-tuning {latest}" if finetune else "from scratch",
-        )
+        how = f"fine-tuning {latest}" if finetune else "from scratch"
+        if request.candidates > 1:
+            how += f", {request.candidates} candidates chosen in the twin"
+        log.info("%d new episodes: training %s on %d (%s)", len(new), s.profile, len(uids), how)
         try:
             outcome = run_training(request)
             result = self._gate_and_publish(outcome, latest, len(new))

@@ -8,8 +8,7 @@ from typing import Literal
 from services.common.config import limits
 from services.common.errors import ConfigError
 from services.common.keys import KeySpaceError, check_name
-
-ALL_SUBTASKS = ("GraspBottle", "GraspCap", "Rotate")
+from services.common.task import SUBTASKS as ALL_SUBTASKS
 
 
 @dataclass
@@ -43,6 +42,13 @@ class TrainerSettings:
     threads: int = field(default=0, metadata=limits(min=0, max=1024))
     # Serve every version's files over Zenoh while running (robots fetch from here).
     serve: bool = True
+    # A pass that trains from scratch (the first version, or every one with init = "scratch") trains the
+    # networks of `candidates_for` (empty: every subtask) this many times from different seeds and keeps,
+    # per subtask, the set with the most successes in the twin from `select_trials` training episodes'
+    # hand-overs (`m2r train --candidates`, trainer.twin_select). Fine-tuning passes train one set.
+    candidates: int = field(default=1, metadata=limits(min=1, max=64))
+    candidates_for: list[str] = field(default_factory=list)
+    select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))
 
     def __post_init__(self) -> None:
         try:
@@ -56,3 +62,9 @@ class TrainerSettings:
                 raise ConfigError(f"trainer.subtasks[{i}] = {s!r}: must be one of {', '.join(ALL_SUBTASKS)}")
         if len(set(self.subtasks)) != len(self.subtasks):
             raise ConfigError(f"trainer.subtasks: {self.subtasks} names a subtask twice")
+        for i, s in enumerate(self.candidates_for):
+            if s not in self.subtasks:
+                trained = ", ".join(self.subtasks)
+                raise ConfigError(
+                    f"trainer.candidates_for[{i}] = {s!r}: must be one of trainer.subtasks ({trained})"
+                )

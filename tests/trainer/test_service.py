@@ -51,6 +51,11 @@ def test_settings_are_validated_from_the_config_file(tmp_path: Path) -> None:
         ('subtasks = ["Pour"]', "trainer.subtasks"),
         ("max_regression = -1.0", "must be >= 0"),
         ("retrain = true", "unknown key 'trainer.retrain'"),
+        ("candidates = 0", "must be >= 1"),
+        (
+            'subtasks = ["GraspBottle"]\ncandidates_for = ["Rotate"]',
+            r"trainer.candidates_for\[0\] = 'Rotate'",
+        ),
     ):
         path.write_text(f"[trainer]\n{bad}\n")
         with pytest.raises(ConfigError, match=match):
@@ -78,6 +83,28 @@ def test_passes_retrain_after_k_new_episodes_and_fine_tune(recorded_home: Path, 
     child = store.load_version(home / "models" / POLICY / "v0002", trusted)
     assert child.provenance.parent_version == "v0001" and len(child.provenance.shards) == 4
     assert "GraspBottle.global/parent_val_loss" in child.metrics
+
+
+def test_a_pass_from_scratch_chooses_candidates_in_the_twin_fine_tuning_trains_one_set(
+    recorded_home: Path, tmp_path: Path
+) -> None:
+    uids = [r.episode_uid for r in episodes_of(recorded_home)]
+    home = copy_home(recorded_home, tmp_path / "home", uids[:3])
+    svc = TrainerService(
+        config(max_regression=1e6, min_new_episodes=1, candidates=2, select_trials=1), home=home
+    )
+    assert svc.run_pass().version == "v0001"
+    trusted = signing.trusted_keys(home / "keys")
+    first = store.load_version(home / "models" / POLICY / "v0001", trusted)
+    assert first.network_names == ["GraspBottle.gaze", "GraspBottle.global"]
+    counts = [first.metrics[f"GraspBottle.select/successes_{m}"] for m in range(2)]
+    assert all(c in (0, 1) for c in counts)
+    assert first.metrics["GraspBottle.select/kept"] == (1 if counts[1] > counts[0] else 0)
+    add_episodes(recorded_home, home, uids[3:])
+    assert svc.run_pass().version == "v0002"  # fine-tuning v0001: one set, nothing chosen
+    second = store.load_version(home / "models" / POLICY / "v0002", trusted)
+    assert second.provenance.parent_version == "v0001"
+    assert not any(".select/" in k for k in second.metrics)
 
 
 def test_a_rejected_candidate_is_not_retrained_on_the_same_data(
