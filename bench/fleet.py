@@ -16,6 +16,7 @@ from pathlib import Path
 
 from bench.common import PY, Child, Sampler, router
 from bench.template import Template
+from services.common.keys import FleetKeys
 
 FLEET = "bench"
 
@@ -71,7 +72,7 @@ def run_raw(
                     "--endpoint",
                     r.endpoint,
                     "--key",
-                    f"m2r/{FLEET}/master/*/*",
+                    FleetKeys(FLEET).all_master_streams(),
                     "--expect",
                     str(n_msgs),
                     "--out",
