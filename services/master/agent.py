@@ -69,13 +69,15 @@ class MasterAgent:
             return
         if ack.station != self.station:
             return
+        # The spool first: once the episode leaves _unacked, run() may return, and its files must be gone.
+        dropped = self.spool.delete(ack.episode_uid)
         with self._lock:
             known = self._unacked.pop(ack.episode_uid, None) is not None
             if known:
                 self.stats.episodes_acked += 1
                 self.stats.acked.append(ack.episode_uid)
             self._acked_event.notify_all()
-        if self.spool.delete(ack.episode_uid):
+        if dropped:
             status = delivery_pb2.EpisodeStatus.Name(ack.status)
             log.info("episode %s acknowledged (%s); spool dropped", ack.episode_uid, status)
 
