@@ -60,8 +60,9 @@ class TrainRequest:
     episodes: list[str] | None = None  # only these uids (None: every committed episode)
     keep_checkpoints: bool = False
     progress: bool = True
-    # trainer.twin_select: train every subtask's networks this many times (seeds seed + 1000·m) and keep
-    # the set that succeeds most often in the twin from the hand-over of `select_trials` training episodes
+    # trainer.twin_select: train the networks of `candidates_for` this many times (seeds seed + 1000·m) and
+    # keep the set that succeeds most often in the twin from the hand-over of `select_trials` training
+    # episodes
     candidates: int = 1
     select_trials: int = 20
     candidates_for: tuple[str, ...] = ()  # the subtasks trained as candidates (empty: all of `subtasks`)

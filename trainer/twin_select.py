@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common.errors import ConfigError
 from trainer.pipeline import TrainedPolicy, publish_policy
 from trainer.profiles import Profile
 
@@ -39,8 +40,6 @@ Scorer = Callable[[TrainedPolicy, str], int]
 
 def candidate_profile(profile: Profile, subtasks, candidates: int) -> Profile:
     """The profile that trains `candidates` members of each of `subtasks`' networks."""
-    from services.common.errors import ConfigError
-
     if candidates < 1:
         raise ConfigError(f"--candidates must be at least 1, got {candidates}")
     if profile.ensemble and candidates > 1:
@@ -72,24 +71,20 @@ def select_candidates(
         return trained
     networks, results, metrics = {}, {}, {}
     for spec in trained.specs:
-        if subtasks is not None and spec.subtask not in subtasks:
-            kept = candidate(trained, spec.subtask, 0, profile)
-            networks |= kept.networks
-            results |= kept.results
-            metrics |= kept.metrics
-            continue
-        counts = []
-        for member in range(candidates):
-            one = candidate(trained, spec.subtask, member, profile)
-            counts.append(int(score(one, spec.subtask)))
-            metrics[f"{spec.subtask}.select/successes_{member}"] = float(counts[-1])
-        best = int(np.argmax(counts))
-        log.info("%s: candidates' successes %s, kept %d", spec.subtask, counts, best)
+        best = 0  # a subtask not chosen here has one set, member 0
+        if subtasks is None or spec.subtask in subtasks:
+            counts = [
+                int(score(candidate(trained, spec.subtask, m, profile), spec.subtask))
+                for m in range(candidates)
+            ]
+            metrics |= {f"{spec.subtask}.select/successes_{m}": float(c) for m, c in enumerate(counts)}
+            best = int(np.argmax(counts))
+            metrics[f"{spec.subtask}.select/kept"] = float(best)
+            log.info("%s: candidates' successes %s, kept %d", spec.subtask, counts, best)
         kept = candidate(trained, spec.subtask, best, profile)
         networks |= kept.networks
         results |= kept.results
         metrics |= kept.metrics
-        metrics[f"{spec.subtask}.select/kept"] = float(best)
     return TrainedPolicy(profile, trained.specs, networks, results, metrics)
 
 
@@ -98,8 +93,6 @@ class TwinScorer:
     `trials` training episodes (seeded pick; every episode once before any twice)."""
 
     def __init__(self, corpus, scratch: Path, *, trials: int, seed: int, progress: bool = True) -> None:
-        from services.common.errors import ConfigError
-
         if trials < 1:
             raise ConfigError(f"--select-trials must be at least 1, got {trials}")
         records = [corpus.episodes[u] for u in corpus.train_uids if corpus.episodes[u].seed is not None]
