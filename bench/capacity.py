@@ -71,11 +71,21 @@ def point(work: Path, tpl: Path, n: int, episodes: int) -> dict:
         * sum(v for k, v in ing["threads_cpu_s"].items() if k.startswith("shard I/O"))
         / max(cat["messages"], 1),
         "us_total": 1e6 * sum(ing["threads_cpu_s"].values()) / max(cat["messages"], 1),
+        "commit_ms": _commit_ms(ing),
         "ok": loss_ok and lat_ok and rss_ok,
         "why": ", ".join(
             w for w, bad in (("loss", not loss_ok), ("latency", not lat_ok), ("memory", not rss_ok)) if bad
         ),
     }
+
+
+def _commit_ms(ing: dict) -> dict[str, tuple[float | None, float | None]]:
+    """p50 / p99 (ms) of a whole commit and of each of its phases (bench/ingest_proc.py --probe)."""
+    out = {}
+    for name, seconds in (("commit", ing["commit_s"]), *ing["commit_phases_s"].items()):
+        ms = [1e3 * s for s in seconds]
+        out[name] = (percentile(ms, 50), percentile(ms, 99))
+    return out
 
 
 def main() -> None:
@@ -177,6 +187,15 @@ def main() -> None:
         for p in points
     ]
     report.tables.append(Table("Sweep (each point: every station records whole episodes)", cols, rows))
+    phases = list(dict.fromkeys(name for p in points for name in p["commit_ms"]))
+    report.tables.append(
+        Table(
+            "Commits on the commit threads, p50 / p99 ms (the whole commit, then its parts: the last chunks "
+            "are encoded, or waited for on the shard I/O threads, inside finish; the Ack follows the insert)",
+            ["stations", *phases],
+            [[p["n"], *(_p50_p99(p["commit_ms"].get(name)) for name in phases)] for p in points],
+        )
+    )
     first_bad = next((p for p in points if not p["ok"]), None)
     if first_bad is not None:
         fb = first_bad
@@ -278,6 +297,12 @@ def _burst_comparison(work: Path) -> str:
         "drains (one per 2 ms at most: services/ingest/service.py POLL_MIN_S) finds only the samples that "
         "arrived since the last, where a burst fills whole batches."
     )
+
+
+def _p50_p99(pair: tuple[float | None, float | None] | None) -> str:
+    if pair is None or pair[0] is None:
+        return "—"
+    return f"{pair[0]:.1f} / {pair[1]:.1f}"
 
 
 def _cores() -> int:

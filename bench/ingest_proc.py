@@ -8,8 +8,10 @@ Nothing of the ingest is replaced; a few methods are wrapped to observe them:
                its batch is written — the Ingestor's `stored_walls` hook — minus the capture_wall_ns the
                station stamped when it put the message; commits run on the commit threads, so end→Ack is
                measured by the stations); make_durable: commit durations (finish, fsync, rename,
-               catalog, Ack); the largest batch the writer thread drained (the Zenoh channel in front of
-               it holds at most queue_max_samples) and the inbox's queued bytes every 0.1 s
+               catalog, Ack) and of their parts (ShardWriter._write_chunks: the last chunks;
+               ShardWriter.finish; Catalog.insert); the largest batch the writer thread drained
+               (the Zenoh channel in front of it holds at most queue_max_samples) and the inbox's
+               queued bytes every 0.1 s
     --profile  cProfile on the writer thread (IngestService._writer), grouped by component
 
 Always: CPU time per thread (/proc/self/task/*/stat; Zenoh's Rust threads have names, the Python threads
@@ -37,10 +39,11 @@ from bench.common import short_func
 from services.common.config import CommonConfig, ServiceConfig, ZenohSettings
 from services.ingest import commit as commit_module
 from services.ingest import ingestor as ingestor_module
+from services.ingest.catalog import Catalog
 from services.ingest.ingestor import Ingestor
 from services.ingest.service import IngestService
 from services.ingest.settings import IngestSettings
-from services.ingest.shard_writer import io_thread_native_ids
+from services.ingest.shard_writer import ShardWriter, io_thread_native_ids
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 # Python-created threads are all "python" in /proc; in this process (main thread idle on stdin), once the
@@ -129,6 +132,19 @@ def profile_summary(prof: cProfile.Profile, top: int = 20) -> dict:
     }
 
 
+def _timed(fn, into: list[float]):
+    """`fn`, wrapped so that each call's duration (s) is appended to `into`."""
+
+    def timed(*a, **kw):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **kw)
+        finally:
+            into.append(time.perf_counter() - t0)
+
+    return timed
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--endpoint", required=True)
@@ -142,6 +158,7 @@ def main() -> None:
 
     latency = array("q")
     commits: list[float] = []
+    phases: dict[str, list[float]] = collections.defaultdict(list)
     queue_max = [0]
     if args.probe:
         handle_samples, make_durable = Ingestor.handle_samples, commit_module.make_durable
@@ -155,15 +172,12 @@ def main() -> None:
             now = time.time_ns()
             latency.extend(now - w for w in walls)
 
-        def _make_durable(*a, **kw):
-            t0 = time.perf_counter()
-            try:
-                return make_durable(*a, **kw)
-            finally:
-                commits.append(time.perf_counter() - t0)
-
         Ingestor.handle_samples = _handle_samples
-        commit_module.make_durable = ingestor_module.make_durable = _make_durable
+        commit_module.make_durable = ingestor_module.make_durable = _timed(make_durable, commits)
+        ShardWriter._write_chunks = _timed(ShardWriter._write_chunks, phases["last chunks"])
+        finish = "finish (last chunks, summary, fsyncs, rename)"
+        ShardWriter.finish = _timed(ShardWriter.finish, phases[finish])
+        Catalog.insert = _timed(Catalog.insert, phases["catalog insert"])
     prof = cProfile.Profile() if args.profile else None
     writer_tid = [0]
     writer = IngestService._writer
@@ -231,12 +245,13 @@ def main() -> None:
         "events": dict(snap.events),
         "backpressure_waits": service.backpressure_waits,
         "queue_max_bytes": max(queue_max[0], service.batch_max_bytes),
-        "writer_nice": service.writer_nice,
+        "nice": service.nice,
         "batches": service.batches,
         "batch_max_samples": service.batch_max_samples,
         "batch_max_bytes": service.batch_max_bytes,
         "latency_ms": _percentiles(latency),
         "commit_s": commits,
+        "commit_phases_s": phases,
         "profile": profile_summary(prof) if prof is not None else None,
     }
     args.out.write_text(json.dumps(out))

@@ -40,6 +40,9 @@ from services.common.session import demo_publisher, open_session
 END_REPEAT_S = 2.0
 EPISODE_GAP_S = 0.5
 BURST_TURN = 256
+# paced: a wake-up puts every message due within EARLY_NS (at most that early), so the process wakes about
+# once per EARLY_NS rather than once per message (a wake-up per message cost more CPU than the puts).
+EARLY_NS = 1_000_000
 
 
 class Episode:
@@ -146,7 +149,7 @@ def run_paced(stations: list[Station], episodes: int, t0_ns: int, lateness: arra
     while heap:
         due, k = heap[0]
         now = time.monotonic_ns()
-        if due > now:
+        if due > now + EARLY_NS:
             time.sleep((due - now) / 1e9)
             continue
         s = state[k]

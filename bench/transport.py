@@ -35,10 +35,10 @@ def main() -> None:
     stations = 4
     reps = 2 if args.quick else 4
     raw_eps = m2r_eps = 4 if args.quick else 8  # the same messages to both receivers
-    # The ingest raises its writer thread's priority (writer_nice); the bare subscriber runs at the default
+    # The ingest raises its own threads' priority ([ingest] nice); the bare subscriber runs at the default
     # and at that priority too, and each pair's baseline is the faster of the two, so no ratio comes from
     # the priority alone.
-    nice = IngestSettings().writer_nice
+    nice = IngestSettings().nice
     raws, m2rs, raws_at = [], [], {0: [], nice: []}
     for rep in range(reps):  # alternated, so both see the same neighbours' load
         for n in raws_at:
@@ -179,9 +179,9 @@ def main() -> None:
     )
     med_at = {at[0]["nice"]: statistics.median(r["bytes_per_s"] for r in at) / 1e6 for at in raws_at.values()}
     report.note(
-        f"Priorities: the ingest's writer thread ran at nice {ing.get('writer_nice')} (the default of "
-        "`[ingest] writer_nice`; below 0 it needs root, CAP_SYS_NICE or the unit's LimitNICE), the stations, "
-        "the router and the ingest's other threads at nice 0; the bare subscriber at nice "
+        f"Priorities: the ingest's writer, commit and shard I/O threads ran at nice {ing.get('nice')} (the "
+        "default of `[ingest] nice`; below 0 it needs root, CAP_SYS_NICE or the unit's LimitNICE), the "
+        "stations, the router and the ingest's Zenoh threads at nice 0; the bare subscriber at nice "
         + " and at nice ".join(f"{n} ({v:.1f} MB/s, median)" for n, v in med_at.items())
         + ", and each pair's baseline is the faster of the two."
     )
@@ -238,7 +238,7 @@ def _writer_wait(delays: dict[str, float], writer_cpu: float, per_msg_us: float)
     others = sum(v for k, v in delays.items() if k != WRITER)
     return said + (
         "for a core (schedstat): it had one most of the time, so its own CPU per message "
-        f"({per_msg_us:.1f} µs) bounds the goodput; the ingest's other threads, which it outranks, waited "
+        f"({per_msg_us:.1f} µs) bounds the goodput; the ingest's other threads waited "
         f"{others:.2f} s in all."
     )
 

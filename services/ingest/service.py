@@ -140,7 +140,7 @@ class IngestService:
         self.batches = 0  # drains that brought samples
         self.batch_max_samples = 0  # the largest of them, samples and bytes
         self.batch_max_bytes = 0
-        self.writer_nice: int | None = None  # the writer thread's nice, once it runs
+        self.nice: int | None = None  # the nice of the writer, commit and shard I/O threads, once they run
         self._status_encoding = _PROTOBUF.with_schema(wire.schema_name(ingest_pb2.IngestStatus))
 
     # -- life cycle ---------------------------------------------------------------------------------
@@ -228,12 +228,13 @@ class IngestService:
     def _writer(self) -> None:
         ingestor = self._ingestor
         try:
+            # Raised before the ingest's own threads start, so they inherit it (a thread takes its
+            # creator's nice): the commit and shard I/O threads are on every episode's way to its Ack.
+            # Zenoh's threads, started with the session, keep the process's priority.
+            nice = self.settings.nice
+            self.nice = set_thread_nice(nice, asked=nice != IngestSettings().nice)
             ingestor.start()
-            # Only this thread is raised: the commit and shard I/O threads, started before, keep the
-            # process's priority (a thread inherits its creator's nice).
             start_io_threads()
-            nice = self.settings.writer_nice
-            self.writer_nice = set_thread_nice(nice, asked=nice != IngestSettings().writer_nice)
         except BaseException as e:  # whatever it is, start() must hear of it: it waits for _started
             if not isinstance(e, M2RError | OSError):
                 log.exception("the writer thread failed to start")
@@ -330,9 +331,10 @@ def set_thread_nice(nice: int, *, asked: bool = True) -> int:
     A refusal is a warning when the value was `asked` for, else (the default, for a user without the
     privilege) a line at info level.
 
-    Measured in bench/transport.py (docs/benchmarks.md §1): on the 2-core bench machine, where stations
-    and router share the ingest's cores, the writer thread at nice -10 commits more under a burst than at
-    their priority; the bare subscriber, the baseline, is slower at -10 than at 0.
+    Measured on the 2-core bench machine, where stations and router share the ingest's cores
+    (docs/benchmarks.md): at nice -10 the writer thread commits more under a burst than at their priority
+    (§1; the bare subscriber, the baseline, is slower at -10 than at 0), and with the commit and shard I/O
+    threads at -10 too, a commit under 40 stations took 21 ms (median) instead of 44-63 ms (§2).
     """
     tid = threading.get_native_id()
     try:
@@ -346,7 +348,7 @@ def set_thread_nice(nice: int, *, asked: bool = True) -> int:
     except OSError as e:
         log.log(
             logging.WARNING if asked else logging.INFO,
-            "the writer thread stays at nice %d: setting [ingest] writer_nice = %d needs CAP_SYS_NICE or a "
+            "the ingest's threads stay at nice %d: setting [ingest] nice = %d needs CAP_SYS_NICE or a "
             "RLIMIT_NICE that allows it (LimitNICE=%d in the systemd unit): %s",
             current,
             nice,

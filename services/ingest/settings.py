@@ -44,12 +44,14 @@ class IngestSettings:
     queue_max_samples: int = field(default=16384, metadata=limits(min=64, max=1 << 20))
     # Bytes of resend replies held for the writer thread before Zenoh's delivery thread waits.
     queue_max_bytes: int = field(default=256 * MIB, metadata=limits(min=1 * MIB, max=1 << 36))
-    # Nice value of the writer thread, the ingest's one serial stage: where the ingest shares its cores
-    # (with stations, a router or a trainer on the box) every time it loses its core the whole pipeline
-    # waits. Below the process's own nice it needs CAP_SYS_NICE or RLIMIT_NICE (the unit's LimitNICE=);
-    # without either the writer keeps the process's priority and the ingest says so at start (a warning
-    # when this was set, an info line for the default). 0 with a process at nice 0: leave it.
-    writer_nice: int = field(default=-10, metadata=limits(min=-20, max=19))
+    # Nice value of the ingest's own threads: the writer (its one serial stage), the commit threads and the
+    # shard I/O threads (every episode's way to its Ack); Zenoh's threads keep the process's. Where the
+    # ingest shares its cores (with stations, a router or a trainer on the box) each time these lose a
+    # core the pipeline waits (docs/benchmarks.md §2: commit latency under load). Below the process's own
+    # nice it needs CAP_SYS_NICE or RLIMIT_NICE (the unit's LimitNICE=); without either they keep the
+    # process's priority and the ingest says so at start (a warning when this was set, an info line for
+    # the default). 0 with a process at nice 0: leave it.
+    nice: int = field(default=-10, metadata=limits(min=-20, max=19))
 
     def __post_init__(self) -> None:
         for i, station in enumerate(self.stations):

@@ -1,4 +1,5 @@
-"""The writer thread's priority (`[ingest] writer_nice`): only it is raised, and a refusal is survived."""
+"""The ingest's threads' priority (`[ingest] nice`): the writer, commit and shard I/O threads are raised,
+Zenoh's are not, and a refusal is survived."""
 
 from __future__ import annotations
 
@@ -18,14 +19,23 @@ def nice_of(tid: int) -> int:
     return os.getpriority(os.PRIO_PROCESS, tid)
 
 
-def test_only_the_writer_thread_takes_writer_nice(router, tmp_path: Path) -> None:
+def thread_ids() -> set[int]:
+    return {int(t) for t in os.listdir("/proc/self/task")}
+
+
+def test_the_ingest_threads_take_nice_and_zenoh_threads_do_not(router, tmp_path: Path) -> None:
     own = nice_of(threading.get_native_id())
     target = min(own + 3, 19)  # a higher nice value needs no privilege
-    with running_ingest(router.endpoint, tmp_path, writer_nice=target) as ingest:
+    before = thread_ids()
+    with running_ingest(router.endpoint, tmp_path, nice=target) as ingest:
         writer = ingest._thread.native_id
-        assert ingest.writer_nice == target == nice_of(writer)
-        helpers = ingest._ingestor.commit_thread_native_ids + io_thread_native_ids()
-        assert helpers and all(nice_of(t) == own for t in helpers), [nice_of(t) for t in helpers]
+        assert ingest.nice == target == nice_of(writer)
+        # The I/O pool is per process: a test before this one may have started it at another priority.
+        io = [t for t in io_thread_native_ids() if t not in before]
+        commit = ingest._ingestor.commit_thread_native_ids
+        assert commit and all(nice_of(t) == target for t in commit + io), [nice_of(t) for t in commit + io]
+        others = thread_ids() - before - {writer, *commit, *io}
+        assert others and all(nice_of(t) == own for t in others)  # Zenoh's, started with the session
     assert nice_of(threading.get_native_id()) == own
 
 
@@ -46,11 +56,12 @@ def test_a_refused_priority_leaves_the_ingest_running_and_says_why(
     own = nice_of(threading.get_native_id())
     with (
         caplog.at_level(logging.WARNING, "m2r.ingest"),
-        running_ingest(router.endpoint, tmp_path, writer_nice=own - 5) as ingest,
+        running_ingest(router.endpoint, tmp_path, nice=own - 5) as ingest,
     ):
-        assert ingest.writer_nice == own == nice_of(ingest._thread.native_id)
+        assert ingest.nice == own == nice_of(ingest._thread.native_id)
         assert ingest.status().ingest_id  # it runs
-    assert any("writer_nice" in r.getMessage() and "not permitted" in r.getMessage() for r in caplog.records)
+    said = [r.getMessage() for r in caplog.records]
+    assert any("[ingest] nice" in m and "not permitted" in m for m in said), said
 
 
 @pytest.mark.usefixtures("refused")
@@ -58,6 +69,6 @@ def test_the_default_priority_refused_is_an_info_line_not_a_warning(
     router, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     with caplog.at_level(logging.INFO, "m2r.ingest"), running_ingest(router.endpoint, tmp_path) as ingest:
-        assert ingest.writer_nice == nice_of(ingest._thread.native_id)
-    said = [r for r in caplog.records if "writer_nice" in r.getMessage()]
+        assert ingest.nice == nice_of(ingest._thread.native_id)
+    said = [r for r in caplog.records if "[ingest] nice" in r.getMessage()]
     assert said and all(r.levelno == logging.INFO for r in said)
