@@ -210,6 +210,7 @@ def main() -> None:
                 if busy >= 90 * _cores()
                 else "The cores were not full: the ingest's own processing rate is the bound."
             )
+            + _commit_note(fb)
         )
     us = sorted(p["us_total"] for p in points)[len(points) // 2]
     usw = sorted(p["us_writer"] for p in points)[len(points) // 2]
@@ -296,6 +297,20 @@ def _burst_comparison(work: Path) -> str:
         "at real-time rates Zenoh's rx thread wakes for nearly every sample and each of the writer thread's "
         "drains (one per 2 ms at most: services/ingest/service.py POLL_MIN_S) finds only the samples that "
         "arrived since the last, where a burst fills whole batches."
+    )
+
+
+def _commit_note(p: dict) -> str:
+    """What the commits of point `p` say of its end→Ack latency (the commit is most of an Ack's way)."""
+    whole = p["commit_ms"].get("commit")
+    if not whole or whole[1] is None or p["ack_p99"] is None:
+        return ""
+    parts = ", ".join(
+        f"{k} {v[1]:.0f} ms" for k, v in p["commit_ms"].items() if k != "commit" and v[1] is not None
+    )
+    return (
+        f" End→Ack p99 was {p['ack_p99']:.0f} ms; a commit on the commit threads took {whole[1]:.0f} ms at "
+        f"p99 ({whole[0]:.0f} ms median)" + (f"; its parts at p99: {parts}." if parts else ".")
     )
 
 
