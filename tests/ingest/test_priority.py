@@ -23,6 +23,12 @@ def thread_ids() -> set[int]:
     return {int(t) for t in os.listdir("/proc/self/task")}
 
 
+def zenoh_threads() -> list[int]:
+    """Zenoh's runtime threads (named rx-0, tx-0, app-0, net-0, ...; one runtime per process)."""
+    names = {t: Path(f"/proc/self/task/{t}/comm").read_text().strip() for t in thread_ids()}
+    return [t for t, name in names.items() if name.split("-")[0] in {"rx", "tx", "app", "net", "acc"}]
+
+
 def test_the_ingest_threads_take_nice_and_zenoh_threads_do_not(router, tmp_path: Path) -> None:
     own = nice_of(threading.get_native_id())
     target = min(own + 3, 19)  # a higher nice value needs no privilege
@@ -34,8 +40,8 @@ def test_the_ingest_threads_take_nice_and_zenoh_threads_do_not(router, tmp_path:
         io = [t for t in io_thread_native_ids() if t not in before]
         commit = ingest._ingestor.commit_thread_native_ids
         assert commit and all(nice_of(t) == target for t in commit + io), [nice_of(t) for t in commit + io]
-        others = thread_ids() - before - {writer, *commit, *io}
-        assert others and all(nice_of(t) == own for t in others)  # Zenoh's, started with the session
+        zenoh = zenoh_threads()
+        assert zenoh and all(nice_of(t) == own for t in zenoh)
     assert nice_of(threading.get_native_id()) == own
 
 
