@@ -8,15 +8,17 @@ Frames: stereo 256² global views rendered from the master variant of the sim (s
             profile's view size (DCT-scaled decode) and the `paper` profile's 256²; where no resize is left
             decode_view returns the decoder's (H, W, 3) buffer as a (3, H, W) view, so the CHW transpose
             happens in the copy its consumers make anyway (read_episode's frames array, view_tensor's stack)
-Rates are per CPU-second of the measuring thread (time.thread_time), in 12 alternating slices per side, the
-median reported: single-threaded codec work measured this way does not count the neighbours' load.
+Rates are per CPU-second of the measuring thread (time.thread_time), in 12 alternating slices per side:
+single-threaded codec work measured this way does not count the neighbours' load, but the machine's own
+speed drifts (a full run once had a whole side's median 33 % below the other's while the slices' ranges
+overlapped), so the ratio is the median of the slice pairs' ratios, each pair run back to back.
 """
 
 from __future__ import annotations
 
 import time
 
-from bench.common import Report, Table, bench_args, finish, ratio_row
+from bench.common import Report, Table, bench_args, finish, paired_row
 
 
 def _rate(fn, items, seconds: float) -> float:
@@ -112,9 +114,9 @@ def main() -> None:
     rows = []
     for name, m2r_fn, m2r_items, base_fn, base_items, base_label in cases:
         m_r, b_r = _paired(m2r_fn, m2r_items, base_fn, base_items, secs)
-        m, b = sorted(m_r)[len(m_r) // 2], sorted(b_r)[len(b_r) // 2]
-        report.add(ratio_row(name, m, b, "per CPU-s", base_label, 0.90))
-        rows.append([name, m, min(m_r), max(m_r), b, min(b_r), max(b_r)])
+        row = paired_row(name, m_r, b_r, "per CPU-s", base_label, 0.90)
+        report.add(row)
+        rows.append([name, row.value, min(m_r), max(m_r), row.baseline, min(b_r), max(b_r)])
     decoded = [simplejpeg.decode_jpeg(j, colorspace="RGB") for j in jpegs]
     chw = _rate(lambda rgb: np.ascontiguousarray(rgb.transpose(2, 0, 1)), decoded, secs)
     dec = _rate(lambda j: simplejpeg.decode_jpeg(j, colorspace="RGB"), jpegs, secs)
