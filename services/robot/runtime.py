@@ -17,9 +17,10 @@ One control step, in order:
     command      target = state7 + Δ (services.kinematics.state.apply_action7) for the acting arm, the other
                  arm holds; while the acting gripper's fingers are stopped by the object in a grasp
                  subtask, only its gripper Δ (transitions.holds_still: the arm holds still as it grips,
-                 counted in grip_held_steps); a NaN/inf or wrong-shape Δ → hold ("invalid_action"); a
-                 step whose inference outlasted stall_periods control periods on the robot's clock →
-                 hold ("stalled_policy"); robot.act clamps the rest (services.robot.safety)
+                 counted in grip_held_steps); in GraspCap a gripper Δ closing less than the dead band is
+                 sent as none (transitions.gripper_step); a NaN/inf or wrong-shape Δ → hold
+                 ("invalid_action"); a step whose inference outlasted stall_periods control periods on the
+                 robot's clock → hold ("stalled_policy"); robot.act clamps the rest (services.robot.safety)
     pacing       with a wall period: the next step starts on the monotonic clock's next period boundary
                  (an overrun is counted and the schedule restarts); without: as fast as the robot steps
                  (the twin in evaluation; its clock is simulated time)
@@ -47,6 +48,7 @@ from services.robot.transitions import (
     SubtaskTracker,
     Transition,
     TransitionRule,
+    gripper_step,
     holds_still,
 )
 
@@ -345,7 +347,8 @@ class PolicyRuntime:
                 elif late:
                     sent = robot.hold("stalled_policy")
                 else:
-                    delta = action.action7
+                    delta = action.action7.copy()
+                    delta[6] = gripper_step(subtask, float(delta[6]), self.rule)
                     if holds_still(subtask, obs.state7[arm][6], obs.gripper_gap_m[arm], self.rule):
                         delta = np.concatenate([np.zeros(6), delta[6:]])  # grip without pushing
                         grip_held += 1

@@ -88,6 +88,9 @@ class TransitionSettings:
     rotate_done_deg: float = field(default=115.0, metadata=limits(min=1.0, max=720.0))
     # The grasp subtasks whose arm holds still while its fingers touch the object ([] for none).
     grip_hold: list[str] = field(default_factory=lambda: ["GraspBottle", "GraspCap"])
+    # In these grasp subtasks a closing smaller than close_deadband_m per step is not sent ([] for none).
+    close_deadband_m: float = field(default=0.001, metadata=limits(min=0.0, max=0.05))
+    close_deadband: list[str] = field(default_factory=lambda: ["GraspCap"])
 
     def rule(self):
         from services.robot.transitions import TransitionRule
@@ -105,6 +108,8 @@ class TransitionSettings:
                 hold_steps=self.hold_steps,
                 rotate_done_rad=math.radians(self.rotate_done_deg),
                 grip_hold=tuple(self.grip_hold),
+                close_deadband_m=self.close_deadband_m,
+                close_deadband=tuple(self.close_deadband),
             )
         except ValueError as e:
             raise ConfigError(f"robot.transitions: {e}") from None

@@ -16,6 +16,7 @@ from services.robot.transitions import (
     SubtaskTracker,
     TransitionRule,
     gripper_grasped,
+    gripper_step,
     holds_still,
     tool_z_turn_rad,
 )
@@ -155,6 +156,47 @@ def test_the_arm_holds_still_while_its_fingers_grip_in_a_grasp_subtask(subtask, 
 def test_only_grasp_subtasks_can_hold_still_while_gripping() -> None:
     with pytest.raises(ValueError, match="grip_hold"):
         TransitionRule(grip_hold=("Rotate",))
+
+
+@pytest.mark.parametrize(
+    ("subtask", "delta", "sent"),
+    [
+        ("GraspCap", -0.0008, 0.0),  # a regression's small closing bias while reaching: not sent
+        ("GraspCap", -0.007, -0.007),  # the demonstrator's closing at the grasp goes through
+        ("GraspCap", 0.0008, 0.0008),  # opening is never held back
+        ("GraspBottle", -0.0008, -0.0008),  # only the listed subtasks
+        ("Rotate", -0.0008, -0.0008),
+    ],
+)
+def test_small_closings_while_reaching_for_the_cap_are_not_sent(subtask, delta, sent) -> None:
+    assert gripper_step(subtask, delta, RULE) == sent
+    assert gripper_step(subtask, delta, TransitionRule(close_deadband=())) == delta
+
+
+def test_the_close_dead_band_is_checked() -> None:
+    with pytest.raises(ValueError, match="close_deadband"):
+        TransitionRule(close_deadband=("Rotate",))
+    with pytest.raises(ValueError, match="close_deadband_m"):
+        TransitionRule(close_deadband_m=-0.001)
+
+
+def test_a_policy_creeping_its_gripper_shut_keeps_it_open_until_it_closes_for_real() -> None:
+    """A policy closing 0.8 mm every step, then 8 mm a step from the fourth, in a subtask with the dead band:
+    the fingers stay fully open through the creep and close only with the large steps."""
+
+    def creep_then_close(subtask: str, state7: np.ndarray, step: int) -> np.ndarray:
+        return np.array([0, 0, 0, 0, 0, 0, -0.008 if step >= 3 else -0.0008])
+
+    robot = KinematicRobot()
+    steps = []
+    rule = TransitionRule(close_deadband=("GraspBottle",))  # the first subtask, so the test starts in it
+    with robot:
+        robot.begin_episode(0)
+        PolicyRuntime(robot, scripted_policy(creep_then_close), rule=rule, max_steps=6).run_episode(
+            on_step=steps.append
+        )
+    grip = [s.sent.target7["right"][6] for s in steps]
+    assert grip == pytest.approx([0.085, 0.085, 0.085, 0.077, 0.069, 0.061])
 
 
 def reach_and_close(subtask: str, state7: np.ndarray, step: int) -> np.ndarray:
