@@ -116,7 +116,7 @@ class Chromium:
         )["sessionId"]
 
     def screenshot_png(self) -> bytes:
-        return base64.b64decode(self.call("Page.captureScreenshot", {"format": "png"}, timeout_s=60)["data"])
+        return base64.b64decode(self.call("Page.captureScreenshot", {"format": "png"}, timeout_s=120)["data"])
 
     def close(self) -> None:
         # Chromium may close the pipe before it answers Browser.close: that is the expected end.

@@ -22,7 +22,10 @@ from tests.dashboard.chromium import Chromium, find_chromium
 from tests.dashboard.fleet import EYE_RGB, FakeFleet
 
 STATIONS = ["station-1", "station-2"]
-BROWSER_RATES_HZ = {"joints": 10.0, "wrench": 25.0, "gaze": 10.0, "stereo": 2.0}
+# The browser test streams one station, slowly: the viewer draws in software on the CPU, and on a loaded
+# machine it fell minutes behind two stations at these rates with the wrench at 25 Hz.
+BROWSER_STATIONS = ["station-1"]
+BROWSER_RATES_HZ = {"joints": 10.0, "wrench": 10.0, "gaze": 10.0, "stereo": 2.0}
 FLEET = "dash"
 # Set to a path (e.g. docs/img/dashboard.png) to keep the browser test's screenshot there.
 SCREENSHOT_ENV = "M2R_DASHBOARD_SCREENSHOT"
@@ -176,13 +179,13 @@ def test_web_viewer_in_headless_chromium_shows_stereo_gaze_and_plots(router, tmp
         def full_colour(image: np.ndarray) -> bool:
             return all(_colour_pixels(image, rgb) > 20_000 for rgb in EYE_RGB.values())
 
-        with FakeFleet(router.endpoint, FLEET, STATIONS, rates_hz=BROWSER_RATES_HZ) as fleet:
+        with FakeFleet(router.endpoint, FLEET, BROWSER_STATIONS, rates_hz=BROWSER_RATES_HZ) as fleet:
             # At least 8 s of data, so the plots hold some history. Headless Chromium rasterises in software
             # and, on a loaded machine, draws the stream far behind real time (seen: 100 s behind after
             # 110 s with both cores taken), so the stream stops after 20 s whether or not the frames have
             # shown yet: more data would only lengthen the wait below.
             started = time.monotonic()
-            while fleet.published["stereo"] < 32 or not (live or time.monotonic() - started > 20):
+            while fleet.published["stereo"] < 16 or not (live or time.monotonic() - started > 20):
                 # A frame is dimmed while the next one decodes: its hue shows either way.
                 image = screenshot()
                 live = live or all(_hue_pixels(image, eye) > 20_000 for eye in EYE_RGB)
