@@ -191,6 +191,7 @@ class TrialResult:
     handed_over: bool = True  # every subtask before the hand-over succeeded (always, without one)
     physics_warnings: dict[str, int] = field(default_factory=dict)  # MuJoCo's, non-zero counters only
     grip_held_steps: int = 0  # steps whose arm held still as it gripped (services.robot.transitions)
+    deadband_steps: int = 0  # steps whose small closing was not sent (services.robot.transitions)
 
 
 @dataclass
@@ -297,6 +298,7 @@ def run_trial(
         handed_over=handed_over,
         physics_warnings=warnings,
         grip_held_steps=result.grip_held_steps,
+        deadband_steps=result.deadband_steps,
     ), result
 
 

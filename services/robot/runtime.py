@@ -17,8 +17,9 @@ One control step, in order:
     command      target = state7 + Δ (services.kinematics.state.apply_action7) for the acting arm, the other
                  arm holds; while the acting gripper's fingers are stopped by the object in a grasp
                  subtask, only its gripper Δ (transitions.holds_still: the arm holds still as it grips,
-                 counted in grip_held_steps); in GraspCap a gripper Δ closing less than the dead band is
-                 sent as none (transitions.gripper_step); a NaN/inf or wrong-shape Δ → hold
+                 counted in grip_held_steps); in close_deadband's subtasks (GraspCap) a gripper Δ closing
+                 less than the dead band while the fingers are free is sent as none (transitions.gripper_step,
+                 counted in deadband_steps); a NaN/inf or wrong-shape Δ → hold
                  ("invalid_action"); a step whose inference outlasted stall_periods control periods on the
                  robot's clock → hold ("stalled_policy"); robot.act clamps the rest (services.robot.safety)
     pacing       with a wall period: the next step starts on the monotonic clock's next period boundary
@@ -153,6 +154,7 @@ class EpisodeResult:
     inference_subtasks: list[str] = field(default_factory=list)  # the subtask of each inference_ms
     step_subtasks: list[str] = field(default_factory=list)  # the subtask of each step_ms
     grip_held_steps: int = 0  # steps whose arm held still while its gripper gripped (transitions.grip_hold)
+    deadband_steps: int = 0  # steps whose small closing was not sent (transitions.close_deadband)
 
 
 class WrenchInput:
@@ -281,7 +283,7 @@ class PolicyRuntime:
         tracker = SubtaskTracker(self.rule, self.period_s)
         inference, inference_subtasks, step_times, step_subtasks = [], [], [], []
         holds: dict[str, int] = {}
-        overruns = grip_held = 0
+        overruns = grip_held = deadband = 0
         outcome = "done"
         self.mode, self.subtask = "running", tracker.subtask
         next_ns = time.monotonic_ns()
@@ -348,8 +350,12 @@ class PolicyRuntime:
                     sent = robot.hold("stalled_policy")
                 else:
                     delta = action.action7.copy()
-                    delta[6] = gripper_step(subtask, float(delta[6]), self.rule)
-                    if holds_still(subtask, obs.state7[arm][6], obs.gripper_gap_m[arm], self.rule):
+                    command_m, gap_m = obs.state7[arm][6], obs.gripper_gap_m[arm]
+                    sent_grip = gripper_step(subtask, float(delta[6]), command_m, gap_m, self.rule)
+                    if sent_grip != delta[6]:
+                        deadband += 1
+                        delta[6] = sent_grip
+                    if holds_still(subtask, command_m, gap_m, self.rule):
                         delta = np.concatenate([np.zeros(6), delta[6:]])  # grip without pushing
                         grip_held += 1
                     sent = robot.act(Command({arm: apply_action7(obs.state7[arm], delta)}))
@@ -387,6 +393,7 @@ class PolicyRuntime:
             holds=holds,
             overruns=overruns,
             grip_held_steps=grip_held,
+            deadband_steps=deadband,
         )
 
     @staticmethod

@@ -26,13 +26,15 @@ three versions trained on the same demonstrations split three ways): 82, 52 and 
 82 and 92 % with it (bottles tilted: 8, 14 and 8 of 50 against 4, 7 and 0; README).
 
 While it reaches for the cap, small closings are not sent (`close_deadband`): in the listed subtasks a
-gripper Δ that closes by less than `close_deadband_m` in a step is sent as none. The demonstrator keeps its
-fingers open down to the grasp and closes them there by 6-9 mm a step, so the gripper's Δ is 0 on most
-steps and large on a few; a regression of it predicts a small closing on every step, which the robot
-added up until the fingers met the cap's top 10-16 mm above the grasp. The whole task, 50 trials, one
-version (README, "Small closings held back"): 64 % without, 72 % with 1 mm (no grasp on the rim left),
-68 % with 2 mm, 38 % with 4 mm (the fingers then closed below the cap's middle); 50, 60 and 56 % from
-the region starts (where 1 mm was chosen).
+gripper Δ that closes by less than `close_deadband_m` in a step is sent as none while the fingers are
+free (the measured opening within `settle_m` of the command; once they touch the cap, every closing
+goes through, so the squeeze can deepen to a grasp). The demonstrator keeps its fingers open down to
+the grasp and closes them there by 6-9 mm a step, so the gripper's Δ is 0 on most steps and large on a
+few; a regression of it predicts a small closing on the steps before, which the robot added up until
+the fingers met the cap's top (10-16 mm above the grasp on the versions measured). The whole task, 50
+trials, one version (README, "Small closings held back"): 64 % without, 72 % with 1 mm (no grasp on
+the rim left), 68 % with 2 mm, 38 % with 4 mm (the fingers then closed below the cap's middle); 50, 60
+and 56 % from the region starts (where 1 mm was chosen).
 
 The rule is a pure function of consecutive observations (SubtaskTracker.update), tested on its own.
 """
@@ -81,8 +83,8 @@ class TransitionRule:
             raise ValueError(f"grip_hold: only {', '.join(GRASP_SUBTASKS)} end with a grasp")
         if not set(self.close_deadband) <= set(GRASP_SUBTASKS):
             raise ValueError(f"close_deadband: only {', '.join(GRASP_SUBTASKS)} reach for a grasp")
-        if not 0.0 <= self.close_deadband_m < 0.085:
-            raise ValueError(f"close_deadband_m must be in [0, 0.085), not {self.close_deadband_m}")
+        if not 0.0 <= self.close_deadband_m <= 0.05:
+            raise ValueError(f"close_deadband_m must be in [0, 0.05] m, not {self.close_deadband_m}")
 
 
 @dataclass(frozen=True)
@@ -111,9 +113,11 @@ def holds_still(subtask: str, command_m: float, gap_m: float, rule: TransitionRu
     return subtask in rule.grip_hold and gripper_blocked(command_m, gap_m, rule)
 
 
-def gripper_step(subtask: str, delta_m: float, rule: TransitionRule) -> float:
-    """The gripper Δ to send: a closing below the dead band while reaching is none (`close_deadband`)."""
-    if subtask in rule.close_deadband and -rule.close_deadband_m < delta_m < 0.0:
+def gripper_step(subtask: str, delta_m: float, command_m: float, gap_m: float, rule: TransitionRule) -> float:
+    """The gripper Δ to send: a closing below the dead band while the fingers are free is none
+    (`close_deadband`); once they touch something, every closing goes through, so a grasp can deepen."""
+    free = gap_m - command_m < rule.settle_m  # the fingers are where they were commanded
+    if subtask in rule.close_deadband and free and -rule.close_deadband_m < delta_m < 0.0:
         return 0.0
     return delta_m
 

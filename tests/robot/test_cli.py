@@ -96,9 +96,9 @@ def test_the_subtasks_that_hold_still_while_gripping_come_from_the_config(tmp_pa
 
 def test_the_close_dead_band_comes_from_the_config(tmp_path: Path) -> None:
     path = tmp_path / "robot.toml"
-    path.write_text("[robot.transitions]\nclose_deadband_m = 0.001\nclose_deadband = []\n")
+    path.write_text("[robot.transitions]\nclose_deadband_m = 0.002\nclose_deadband = []\n")
     rule = load_service_config(path, "robot", RobotSettings).service.transitions.rule()
-    assert rule.close_deadband_m == 0.001 and rule.close_deadband == ()
+    assert rule.close_deadband_m == 0.002 and rule.close_deadband == ()
     path.write_text("[robot.transitions]\nclose_deadband = ['Rotate']\n")
     with pytest.raises(ConfigError, match=r"robot\.transitions: close_deadband"):
         load_service_config(path, "robot", RobotSettings).service.transitions.rule()

@@ -158,45 +158,65 @@ def test_only_grasp_subtasks_can_hold_still_while_gripping() -> None:
         TransitionRule(grip_hold=("Rotate",))
 
 
+FREE, TOUCHING = (0.085, 0.085), (0.019, 0.020)  # (command, measured opening): in the air, on the cap
+
+
 @pytest.mark.parametrize(
-    ("subtask", "delta", "sent"),
+    ("subtask", "delta", "fingers", "sent"),
     [
-        ("GraspCap", -0.0008, 0.0),  # a regression's small closing bias while reaching: not sent
-        ("GraspCap", -0.007, -0.007),  # the demonstrator's closing at the grasp goes through
-        ("GraspCap", 0.0008, 0.0008),  # opening is never held back
-        ("GraspBottle", -0.0008, -0.0008),  # only the listed subtasks
-        ("Rotate", -0.0008, -0.0008),
+        ("GraspCap", -0.0008, FREE, 0.0),  # a regression's small closing bias while reaching: not sent
+        ("GraspCap", -0.007, FREE, -0.007),  # the demonstrator's closing at the grasp goes through
+        ("GraspCap", 0.0008, FREE, 0.0008),  # opening is never held back
+        ("GraspCap", -0.0008, TOUCHING, -0.0008),  # on the cap, a small closing deepens the squeeze
+        ("GraspBottle", -0.0008, FREE, -0.0008),  # only the listed subtasks
+        ("Rotate", -0.0008, FREE, -0.0008),
     ],
 )
-def test_small_closings_while_reaching_for_the_cap_are_not_sent(subtask, delta, sent) -> None:
-    assert gripper_step(subtask, delta, RULE) == sent
-    assert gripper_step(subtask, delta, TransitionRule(close_deadband=())) == delta
+def test_small_closings_while_reaching_for_the_cap_are_not_sent(subtask, delta, fingers, sent) -> None:
+    assert gripper_step(subtask, delta, *fingers, RULE) == sent
+    assert gripper_step(subtask, delta, *fingers, TransitionRule(close_deadband=())) == delta
 
 
 def test_the_close_dead_band_is_checked() -> None:
     with pytest.raises(ValueError, match="close_deadband"):
         TransitionRule(close_deadband=("Rotate",))
-    with pytest.raises(ValueError, match="close_deadband_m"):
-        TransitionRule(close_deadband_m=-0.001)
+    for bad in (-0.001, 0.06, math.nan):
+        with pytest.raises(ValueError, match="close_deadband_m"):
+            TransitionRule(close_deadband_m=bad)
+
+
+def creep_then_close(subtask: str, state7: np.ndarray, step: int) -> np.ndarray:
+    """Closes 0.8 mm every step, then 8 mm a step from the fourth; then creeps again from the seventh."""
+    return np.array([0, 0, 0, 0, 0, 0, -0.008 if 3 <= step < 6 else -0.0008])
+
+
+def run_creep(object_width_m: float) -> tuple[list, object]:
+    robot = KinematicRobot(object_width_m={"right": object_width_m, "left": 0.0})
+    steps = []
+    rule = TransitionRule(close_deadband=("GraspBottle",), hold_steps=100)  # stays in the first subtask
+    with robot:
+        robot.begin_episode(0)
+        result = PolicyRuntime(robot, scripted_policy(creep_then_close), rule=rule, max_steps=9).run_episode(
+            on_step=steps.append
+        )
+    return steps, result
 
 
 def test_a_policy_creeping_its_gripper_shut_keeps_it_open_until_it_closes_for_real() -> None:
-    """A policy closing 0.8 mm every step, then 8 mm a step from the fourth, in a subtask with the dead band:
-    the fingers stay fully open through the creep and close only with the large steps."""
-
-    def creep_then_close(subtask: str, state7: np.ndarray, step: int) -> np.ndarray:
-        return np.array([0, 0, 0, 0, 0, 0, -0.008 if step >= 3 else -0.0008])
-
-    robot = KinematicRobot()
-    steps = []
-    rule = TransitionRule(close_deadband=("GraspBottle",))  # the first subtask, so the test starts in it
-    with robot:
-        robot.begin_episode(0)
-        PolicyRuntime(robot, scripted_policy(creep_then_close), rule=rule, max_steps=6).run_episode(
-            on_step=steps.append
-        )
+    steps, result = run_creep(object_width_m=0.0)  # nothing between the fingers
     grip = [s.sent.target7["right"][6] for s in steps]
-    assert grip == pytest.approx([0.085, 0.085, 0.085, 0.077, 0.069, 0.061])
+    assert grip[:6] == pytest.approx([0.085, 0.085, 0.085, 0.077, 0.069, 0.061])
+    assert grip[6:] == pytest.approx([0.061] * 3)  # free again: the creep is held back again
+    assert result.deadband_steps == 6
+    assert steps[0].action7[6] == pytest.approx(-0.0008)  # the record keeps the policy's own Δ
+
+
+def test_once_the_fingers_touch_the_object_small_closings_deepen_the_squeeze() -> None:
+    steps, result = run_creep(object_width_m=0.066)  # the fingers meet it at the second large step
+    grip = [s.sent.target7["right"][6] for s in steps]
+    assert grip[5] == pytest.approx(0.061)
+    assert grip[6:] == pytest.approx([0.0602, 0.0594, 0.0586])  # measured 0.066, commanded 0.061: touching
+    assert result.deadband_steps == 3
 
 
 def reach_and_close(subtask: str, state7: np.ndarray, step: int) -> np.ndarray:
