@@ -185,7 +185,9 @@ def test_web_viewer_in_headless_chromium_shows_stereo_gaze_and_plots(router, tmp
             # 110 s with both cores taken), so the stream stops after 20 s whether or not the frames have
             # shown yet: more data would only lengthen the wait below.
             started = time.monotonic()
-            while fleet.published["stereo"] < 16 or not (live or time.monotonic() - started > 20):
+            while time.monotonic() - started < 60 and (
+                fleet.published["stereo"] < 16 or not (live or time.monotonic() - started > 20)
+            ):
                 # A frame is dimmed while the next one decodes: its hue shows either way.
                 image = screenshot()
                 live = live or all(_hue_pixels(image, eye) > 20_000 for eye in EYE_RGB)
@@ -193,6 +195,7 @@ def test_web_viewer_in_headless_chromium_shows_stereo_gaze_and_plots(router, tmp
             # The fleet goes quiet (sessions up, nothing published) and the viewer, which lags on the CPU,
             # shows frames at full colour once it has drawn what came.
             fleet.pause()
+            assert fleet.published["stereo"] >= 16, f"the fake fleet published {fleet.published}"
             settled = wait_until(lambda: full_colour(screenshot()), timeout_s=120, interval_s=1.0)
             if settled and os.environ.get(SCREENSHOT_ENV):
                 # For the README: wait until the viewer has caught up (the same picture twice below the
