@@ -356,7 +356,7 @@ class PolicyRuntime:
                         deadband += 1
                         delta[6] = sent_grip
                     if holds_still(subtask, command_m, gap_m, self.rule):
-                        delta = np.concatenate([np.zeros(6), delta[6:]])  # grip without pushing
+                        delta[:6] = 0.0  # grip without pushing (delta is this step's own copy)
                         grip_held += 1
                     sent = robot.act(Command({arm: apply_action7(obs.state7[arm], delta)}))
             if sent.held:
