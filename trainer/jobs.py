@@ -66,6 +66,7 @@ class TrainRequest:
     candidates: int = 1
     select_trials: int = 20
     candidates_for: tuple[str, ...] = ()  # the subtasks trained as candidates (empty: all of `subtasks`)
+    keep_best: int = 1  # the best this many candidates together, kept when they beat the best one alone
 
 
 @dataclass
@@ -124,7 +125,10 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
 def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str:
     """A digest of everything that decides the trained weights: request, data, labels, parent."""
     h = hashlib.sha256()
-    fields = {k: v for k, v in asdict(request).items() if k not in ("home", "progress", "keep_checkpoints")}
+    # the choice among trained candidates (select_trials, keep_best) does not change them: a run kept with
+    # --keep-checkpoints can be chosen from again without training
+    unused = ("home", "progress", "keep_checkpoints", "select_trials", "keep_best")
+    fields = {k: v for k, v in asdict(request).items() if k not in unused}
     fields["episodes"] = sorted(corpus.episodes)
     fields["shards"] = sorted(r.sha256 for r in corpus.episodes.values())
     fields["parent"] = parent.version if parent else ""
@@ -151,6 +155,10 @@ def run_training(request: TrainRequest) -> TrainOutcome:
     env = dist.init()
     if request.candidates > 1 and env.world_size > 1:
         raise ConfigError("candidates are chosen in one process; run without torchrun")
+    if not 1 <= request.keep_best <= request.candidates:
+        raise ConfigError(
+            f"--keep-best must be between 1 and --candidates ({request.candidates}), got {request.keep_best}"
+        )
     if request.candidates > 1 and request.init_from:
         raise ConfigError("candidates train from scratch; fine-tuning (init_from) trains one set")
     parent = None
@@ -197,7 +205,7 @@ def run_training(request: TrainRequest) -> TrainOutcome:
             seed=request.seed,
             progress=request.progress,
         )
-        trained = select_candidates(trained, profile, request.candidates, scorer, chosen)
+        trained = select_candidates(trained, profile, request.candidates, scorer, chosen, request.keep_best)
     baselines = baseline_metrics(trained.specs, corpus.subtask_data(), trained.networks)
     metrics = {**trained.metrics, **baselines}
     trained.metrics = metrics

@@ -213,6 +213,7 @@ class TrainerService:
             candidates=1 if finetune else s.candidates,
             select_trials=s.select_trials,
             candidates_for=tuple(s.candidates_for),
+            keep_best=1 if finetune else s.keep_best,
         )
         how = f"fine-tuning {latest}" if finetune else "from scratch"
         if request.candidates > 1:

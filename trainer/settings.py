@@ -49,6 +49,9 @@ class TrainerSettings:
     candidates: int = field(default=1, metadata=limits(min=1, max=64))
     candidates_for: list[str] = field(default_factory=list)
     select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))
+    # ... and also runs the best `keep_best` together (an ensemble: the robot acts on the mean of their
+    # actions), keeping them when they beat the best one alone (`m2r train --keep-best`).
+    keep_best: int = field(default=1, metadata=limits(min=1, max=64))
 
     def __post_init__(self) -> None:
         try:
@@ -62,6 +65,10 @@ class TrainerSettings:
                 raise ConfigError(f"trainer.subtasks[{i}] = {s!r}: must be one of {', '.join(ALL_SUBTASKS)}")
         if len(set(self.subtasks)) != len(self.subtasks):
             raise ConfigError(f"trainer.subtasks: {self.subtasks} names a subtask twice")
+        if self.keep_best > self.candidates:
+            raise ConfigError(
+                f"trainer.keep_best = {self.keep_best}: at most trainer.candidates ({self.candidates})"
+            )
         for i, s in enumerate(self.candidates_for):
             if s not in self.subtasks:
                 trained = ", ".join(self.subtasks)

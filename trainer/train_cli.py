@@ -73,7 +73,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="with --candidates: twin trials per candidate and subtask (default 20)",
     )
-    parser.add_argument("--keep-checkpoints", action="store_true", help="keep M2R_HOME/runs/<run> afterwards")
+    parser.add_argument(
+        "--keep-best",
+        type=positive_count,
+        default=1,
+        metavar="N",
+        help="with --candidates: also run the N best together (the robot acting on the mean of their "
+        "actions) and keep them as an ensemble when they beat the best one alone (default 1: the best)",
+    )
+    parser.add_argument(
+        "--keep-checkpoints",
+        action="store_true",
+        help="keep M2R_HOME/runs/<run> afterwards (the same command with another --keep-best or "
+        "--select-trials then chooses again without training)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -110,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         candidates=args.candidates,
         select_trials=args.select_trials,
         candidates_for=tuple(args.candidates_for),
+        keep_best=args.keep_best,
     )
     env = dist.init()
     try:
@@ -158,10 +172,13 @@ def _report(outcome, path: Path, world_size: int, as_json: bool, metric_rows) ->
     for s, n in data["steps"].items():
         print(f"    {s:<12} {n['train']:>6} train steps {n['val']:>6} val steps")
     for s, counts in selection_counts(outcome.metrics).items():
-        kept = int(outcome.metrics[f"{s}.select/kept"])
+        m = outcome.metrics
+        kept = [int(m[f"{s}.select/member_{j}"]) for j in range(int(m[f"{s}.select/members"]))]
+        together = m.get(f"{s}.select/ensemble_successes")
+        best = "" if together is None else f", the best {outcome.request.keep_best} together {int(together)}"
         print(
-            f"  {s}: candidates' successes in the twin {counts} of {outcome.request.select_trials}, "
-            f"kept {kept}"
+            f"  {s}: candidates' successes in the twin {counts} of {outcome.request.select_trials}{best}, "
+            f"kept {' + '.join(map(str, kept))}"
         )
     print(f"  {'network':<22} {'split':<5} {'loss':>10} {'zero-motion':>12} {'mean-action':>12}  other")
     for r in rows:

@@ -15,6 +15,12 @@ hand-over of `trials` *training* episodes (services.robot.evaluate, the robot's 
 and limits), one subtask at a time, so the validation episodes stay untouched for `m2r eval`. Per
 subtask the candidate with the most successes is kept (the lowest seed on a tie) and written as the
 version's only set; the metrics record every candidate's count ("<subtask>.select/successes_<m>").
+
+With `keep_best` N > 1 the N candidates with the most successes are also run together, as an ensemble
+(the robot acts on the mean of their chains' actions, trainer.policy), from the same hand-overs; the
+ensemble is kept when it succeeds more often than the best candidate alone (its members in the order of
+their counts, the best first), the best one alone otherwise ("<subtask>.select/ensemble_successes",
+"<subtask>.select/members": how many were kept, "<subtask>.select/member_<j>": which).
 """
 
 from __future__ import annotations
@@ -48,10 +54,18 @@ def candidate_profile(profile: Profile, subtasks, candidates: int) -> Profile:
     return replace(profile, ensemble=tuple((s, candidates) for s in subtasks)) if candidates > 1 else profile
 
 
-def candidate(trained: TrainedPolicy, subtask: str, member: int, profile: Profile) -> TrainedPolicy:
-    """`subtask`'s networks of one member, named as a single set's, with their metrics."""
+def candidate(
+    trained: TrainedPolicy, subtask: str, member: int | list[int], profile: Profile
+) -> TrainedPolicy:
+    """`subtask`'s networks of one member, named as a single set's, with their metrics; of several
+    members (a list), named as an ensemble's in that order under `profile` with that ensemble."""
+    members = [member] if isinstance(member, int) else list(member)
     spec = next(s for s in trained.specs if s.subtask == subtask)
-    names = {spec.network_name(role, member): spec.network_name(role) for role in spec.roles}
+    names = {
+        spec.network_name(role, m): spec.network_name(role, j)
+        for j, m in enumerate(members)
+        for role in spec.roles
+    }
     networks = {new: trained.networks[old] for old, new in names.items()}
     results = {new: trained.results[old] for old, new in names.items()}
     metrics = {}
@@ -59,34 +73,53 @@ def candidate(trained: TrainedPolicy, subtask: str, member: int, profile: Profil
         net, _, metric = key.partition("/")
         if net in names:
             metrics[f"{names[net]}/{metric}"] = value
+    if len(members) > 1:
+        profile = replace(profile, ensemble=((subtask, len(members)),))
     return TrainedPolicy(profile, [spec], networks, results, metrics)
 
 
 def select_candidates(
-    trained: TrainedPolicy, profile: Profile, candidates: int, score: Scorer, subtasks=None
+    trained: TrainedPolicy,
+    profile: Profile,
+    candidates: int,
+    score: Scorer,
+    subtasks=None,
+    keep_best: int = 1,
 ) -> TrainedPolicy:
     """One set of networks per subtask: for `subtasks` (None: all) the candidate `score` rates highest
-    (the lowest member on a tie), for the others their only set. `profile` is the profile without the
-    candidates' ensemble (what the version records)."""
+    (the lowest member on a tie), or the ensemble of the `keep_best` best when it rates higher still; for
+    the others their only set. `profile` is the profile without the candidates' ensemble (the version
+    records it with the ensembles kept here)."""
     if candidates == 1:
         return trained
-    networks, results, metrics = {}, {}, {}
+    if not 1 <= keep_best <= candidates:
+        raise ConfigError(f"--keep-best must be between 1 and --candidates ({candidates}), got {keep_best}")
+    networks, results, metrics, ensembles = {}, {}, {}, []
     for spec in trained.specs:
-        best = 0  # a subtask not chosen here has one set, member 0
-        if subtasks is None or spec.subtask in subtasks:
-            counts = [
-                int(score(candidate(trained, spec.subtask, m, profile), spec.subtask))
-                for m in range(candidates)
-            ]
-            metrics |= {f"{spec.subtask}.select/successes_{m}": float(c) for m, c in enumerate(counts)}
-            best = int(np.argmax(counts))
-            metrics[f"{spec.subtask}.select/kept"] = float(best)
-            log.info("%s: candidates' successes %s, kept %d", spec.subtask, counts, best)
-        kept = candidate(trained, spec.subtask, best, profile)
+        s = spec.subtask
+        members = [0]  # a subtask not chosen here has one set, member 0
+        if subtasks is None or s in subtasks:
+            counts = [int(score(candidate(trained, s, m, profile), s)) for m in range(candidates)]
+            metrics |= {f"{s}.select/successes_{m}": float(c) for m, c in enumerate(counts)}
+            ranked = sorted(range(candidates), key=lambda m: (-counts[m], m))
+            members = ranked[:1]
+            if keep_best > 1:
+                together = int(score(candidate(trained, s, ranked[:keep_best], profile), s))
+                metrics[f"{s}.select/ensemble_successes"] = float(together)
+                if together > counts[ranked[0]]:
+                    members = ranked[:keep_best]
+                    ensembles.append((s, keep_best))
+                log.info("%s: the best %d together succeeded %d times", s, keep_best, together)
+            metrics[f"{s}.select/kept"] = float(members[0])
+            metrics[f"{s}.select/members"] = float(len(members))
+            metrics |= {f"{s}.select/member_{j}": float(m) for j, m in enumerate(members)}
+            log.info("%s: candidates' successes %s, kept %s", s, counts, members)
+        kept = candidate(trained, s, members, profile)
         networks |= kept.networks
         results |= kept.results
         metrics |= kept.metrics
-    return TrainedPolicy(profile, trained.specs, networks, results, metrics)
+    kept_profile = replace(profile, ensemble=tuple(ensembles)) if ensembles else profile
+    return TrainedPolicy(kept_profile, trained.specs, networks, results, metrics)
 
 
 class TwinScorer:

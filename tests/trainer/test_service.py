@@ -52,6 +52,7 @@ def test_settings_are_validated_from_the_config_file(tmp_path: Path) -> None:
         ("max_regression = -1.0", "must be >= 0"),
         ("retrain = true", "unknown key 'trainer.retrain'"),
         ("candidates = 0", "must be >= 1"),
+        ("candidates = 2\nkeep_best = 3", r"trainer.keep_best = 3: at most trainer.candidates \(2\)"),
         (
             'subtasks = ["GraspBottle"]\ncandidates_for = ["Rotate"]',
             r"trainer.candidates_for\[0\] = 'Rotate'",
@@ -91,17 +92,20 @@ def test_a_pass_from_scratch_chooses_candidates_in_the_twin_fine_tuning_trains_o
     uids = [r.episode_uid for r in episodes_of(recorded_home)]
     home = copy_home(recorded_home, tmp_path / "home", uids[:3])
     svc = TrainerService(
-        config(max_regression=1e6, min_new_episodes=1, candidates=2, select_trials=1), home=home
+        config(max_regression=1e6, min_new_episodes=1, candidates=2, select_trials=1, keep_best=2), home=home
     )
     assert svc.run_pass().version == "v0001"
     trusted = signing.trusted_keys(home / "keys")
     first = store.load_version(home / "models" / POLICY / "v0001", trusted)
-    assert first.network_names == ["GraspBottle.gaze", "GraspBottle.global"]
+    members = int(first.metrics["GraspBottle.select/members"])  # 2 if the two together beat the best
+    assert {"GraspBottle.gaze", "GraspBottle.global"} <= set(first.network_names)
+    assert len(first.network_names) == 2 * members
     counts = [first.metrics[f"GraspBottle.select/successes_{m}"] for m in range(2)]
     assert all(c in (0, 1) for c in counts)
     assert first.metrics["GraspBottle.select/kept"] == (1 if counts[1] > counts[0] else 0)
+    assert first.metrics["GraspBottle.select/ensemble_successes"] in (0, 1)
     add_episodes(recorded_home, home, uids[3:])
-    assert svc.run_pass().version == "v0002"  # fine-tuning v0001: one set, nothing chosen
+    assert svc.run_pass().version == "v0002"  # fine-tuning v0001: one set, nothing chosen (keep_best too)
     second = store.load_version(home / "models" / POLICY / "v0002", trusted)
     assert second.provenance.parent_version == "v0001"
     assert not any(".select/" in k for k in second.metrics)

@@ -71,6 +71,44 @@ def test_only_the_named_subtasks_are_chosen_the_others_keep_their_one_set() -> N
     assert "GraspBottle.select/kept" not in chosen.metrics and chosen.metrics["Rotate.select/kept"] == 1
 
 
+def test_the_best_together_are_kept_as_an_ensemble_only_when_they_beat_the_best_alone() -> None:
+    subtasks = {s: d for s, d in data(2).items() if s == "GraspCap"}
+    trained = train_policy(subtasks, candidate_profile(SMOKE, subtasks, 4), epochs=1, progress=False)
+    singles = [3, 7, 1, 7]
+
+    def scorer(together: int):
+        def score(one, subtask: str) -> int:
+            k = one.profile.members(subtask)
+            if k == 1:  # a candidate alone: which one, from its local net's weights
+                local = one.networks["GraspCap.local"]
+                return singles[next(m for m in range(4) if trained.networks[_member("local", m)] is local)]
+            # the ensemble: the two best, the lower member first on their tie
+            assert k == 2 and one.networks["GraspCap.local"] is trained.networks[_member("local", 1)]
+            assert one.networks["GraspCap.local.1"] is trained.networks[_member("local", 3)]
+            return together
+
+        return score
+
+    better = select_candidates(trained, SMOKE, 4, scorer(9), keep_best=2)
+    assert better.profile.members("GraspCap") == 2 and SMOKE.members("GraspCap") == 1
+    assert better.networks["GraspCap.gaze.1"] is trained.networks[_member("gaze", 3)]
+    m = better.metrics
+    assert (m["GraspCap.select/ensemble_successes"], m["GraspCap.select/members"]) == (9, 2)
+    assert (m["GraspCap.select/member_0"], m["GraspCap.select/member_1"]) == (1, 3)
+    assert m["GraspCap.local.1/best_epoch"] == trained.metrics[_member("local", 3) + "/best_epoch"]
+    for together in (7, 2):  # a tie keeps the one set: it costs one chain a step, not two
+        alone = select_candidates(trained, SMOKE, 4, scorer(together), keep_best=2)
+        assert alone.profile is SMOKE and alone.metrics["GraspCap.select/members"] == 1
+        assert alone.networks["GraspCap.local"] is trained.networks[_member("local", 1)]
+        assert not any(n.count(".") > 1 for n in alone.networks)
+    with pytest.raises(ConfigError, match="--keep-best must be between 1 and --candidates"):
+        select_candidates(trained, SMOKE, 4, scorer(9), keep_best=5)
+
+
+def _member(role: str, m: int) -> str:
+    return f"GraspCap.{role}" + ("" if m == 0 else f".{m}")
+
+
 def test_candidates_are_refused_where_they_cannot_be_chosen() -> None:
     with pytest.raises(ConfigError, match="at least 1"):
         candidate_profile(SMOKE, ("GraspCap",), 0)
@@ -85,16 +123,37 @@ def test_m2r_train_candidates_runs_them_in_the_twin_and_publishes_the_kept_set(
 ) -> None:
     home = copy_home(recorded_home, tmp_path / "home")
     args = ["train", "--data", str(home), "--profile", "smoke", "--subtask", "GraspBottle", "--epochs", "1"]
-    args += ["--threads", "1", "--no-progress", "--candidates", "2", "--select-trials", "2"]
+    args += [
+        "--threads",
+        "1",
+        "--no-progress",
+        "--candidates",
+        "2",
+        "--select-trials",
+        "2",
+        "--keep-best",
+        "2",
+    ]
     assert m2r_main(args) == 0
     out = capsys.readouterr().out
-    assert "GraspBottle: candidates' successes in the twin [" in out and "of 2, kept" in out, out
+    assert "GraspBottle: candidates' successes in the twin [" in out and "of 2, the best 2 together" in out, (
+        out
+    )
     loaded = store.load_version(home / "models" / POLICY / "v0001", signing.trusted_keys(home / "keys"))
-    assert loaded.network_names == ["GraspBottle.gaze", "GraspBottle.global"]
-    assert "members" not in loaded.config["subtasks"]["GraspBottle"]
-    counts = [loaded.metrics[f"GraspBottle.select/successes_{m}"] for m in range(2)]
-    assert all(0 <= c <= 2 for c in counts)
-    assert loaded.metrics["GraspBottle.select/kept"] == (1 if counts[1] > counts[0] else 0)
+    m = loaded.metrics
+    counts = [m[f"GraspBottle.select/successes_{i}"] for i in range(2)]
+    together = m["GraspBottle.select/ensemble_successes"]
+    assert all(0 <= c <= 2 for c in [*counts, together])
+    best = 1 if counts[1] > counts[0] else 0
+    assert m["GraspBottle.select/kept"] == best
+    if together > max(counts):  # the two together, the better first
+        assert m["GraspBottle.select/members"] == 2 and m["GraspBottle.select/member_1"] == 1 - best
+        assert len(loaded.config["subtasks"]["GraspBottle"]["members"]) == 2
+        assert "GraspBottle.global.1" in loaded.network_names
+    else:
+        assert m["GraspBottle.select/members"] == 1
+        assert loaded.network_names == ["GraspBottle.gaze", "GraspBottle.global"]
+        assert "members" not in loaded.config["subtasks"]["GraspBottle"]
     # the candidates' scratch versions went with the run's checkpoints
     assert not (home / "runs").exists() or not any((home / "runs").iterdir())
     assert store.list_versions(store.models_root(home), POLICY) == ["v0001"]
@@ -112,3 +171,5 @@ def test_m2r_train_refuses_candidates_it_cannot_train_or_choose(tmp_path: Path, 
     assert "none of Rotate is trained here" in capsys.readouterr().err
     assert m2r_main([*base, "--init-from", "latest"]) == 1
     assert "fine-tuning" in capsys.readouterr().err
+    assert m2r_main([*base, "--keep-best", "3"]) == 1
+    assert "--keep-best must be between 1 and --candidates (2), got 3" in capsys.readouterr().err
