@@ -15,6 +15,12 @@ error against the demonstration's next step (mean squared, in units of the versi
 each view, and how often the two runs took the same route (global or local). The networks learn from
 the master alone; the twin's views are only looked at, never trained on.
 
+Errors that average out and errors that add up look alike in an MSE; a closed loop only cares about the
+second kind, so it also reports the signed means: the position action minus the demonstration's, per axis
+of the arm's base frame (mm a step: a bias that the closed loop adds up step after step), and the gaze
+minus the recorded one, per image coordinate of each eye (px at 256²; the two eyes' x together are the
+disparity, that is the depth the foveae are cut at).
+
 For a subtask with a local net it also reports how much that net steers to the fovea's centre rather than
 to what the fovea shows: on the master's view, its fovea cut FOVEA_SHIFT_PX pixels (of the version's view)
 beside the recorded gaze, in each of ±x and ±y, against cut at the gaze; the mean change of its position
@@ -49,6 +55,13 @@ class SubtaskGap:
     same_route: list[bool] = field(default_factory=list)
     state_error_mm: list[float] = field(default_factory=list)  # twin vs demonstration, acting arm
     fovea_pull_mm: list[float] = field(default_factory=list)  # the local net's steps on the master's view
+    # signed, per step: position action − demonstration (mm, base frame xyz), gaze − recorded (px at 256²,
+    # x_l, y_l, x_r, y_r)
+    action_bias_mm_master: list[list[float]] = field(default_factory=list)
+    action_bias_mm_twin: list[list[float]] = field(default_factory=list)
+    action_bias_mm_recorded_gaze: list[list[float]] = field(default_factory=list)  # master's view and gaze
+    gaze_bias_px_master: list[list[float]] = field(default_factory=list)
+    gaze_bias_px_twin: list[list[float]] = field(default_factory=list)
 
     def summary(self) -> dict[str, float | None]:
         def med(xs):
@@ -59,6 +72,9 @@ class SubtaskGap:
 
         def mean(xs):
             return float(np.mean(xs)) if xs else None
+
+        def means(rows):
+            return np.mean(rows, axis=0).round(4).tolist() if rows else None
 
         return {
             "steps": len(self.action_sq_master),
@@ -71,6 +87,11 @@ class SubtaskGap:
             "same_route": mean(self.same_route),
             "state_error_mm_max": max(self.state_error_mm, default=0.0),
             "fovea_pull_mm_mean": mean(self.fovea_pull_mm),
+            "action_bias_mm_master": means(self.action_bias_mm_master),
+            "action_bias_mm_twin": means(self.action_bias_mm_twin),
+            "action_bias_mm_recorded_gaze": means(self.action_bias_mm_recorded_gaze),
+            "gaze_bias_px_master": means(self.gaze_bias_px_master),
+            "gaze_bias_px_twin": means(self.gaze_bias_px_twin),
         }
 
 
@@ -120,7 +141,29 @@ class GapReport:
             "gaze: median distance to the recorded gaze (px at 256²); action MSE in action stds²;",
             "fovea shift: how far the local net's position action moved with its fovea cut beside the"
             " recorded gaze (mean, mm).",
+            "",
+            "Signed means over the same steps: position action − demonstration (mm a step, the arm's base"
+            " frame x, y, z) and gaze − recorded gaze (px at 256², left x, y, right x, y):",
+            "",
+            "| subtask | action bias, master | action bias, twin | action bias, master view, recorded gaze "
+            "| gaze bias, master | gaze bias, twin |",
+            "|---|---|---|---|---|---|",
         ]
+        for s, g in self.subtasks.items():
+            m = g.summary()
+            if not m["steps"]:
+                continue
+            cells = [
+                "—" if m[k] is None else ", ".join(f"{v:+.2f}" for v in m[k])
+                for k in (
+                    "action_bias_mm_master",
+                    "action_bias_mm_twin",
+                    "action_bias_mm_recorded_gaze",
+                    "gaze_bias_px_master",
+                    "gaze_bias_px_twin",
+                )
+            ]
+            rows.append(f"| {s} | " + " | ".join(cells) + " |")
         return "\n".join(rows)
 
 
@@ -201,6 +244,12 @@ def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap)
     demo = table.action7[k]
     gap.action_sq_master.append(float(np.mean(((on_master.action7 - demo) / std) ** 2)))
     gap.action_sq_twin.append(float(np.mean(((on_twin.action7 - demo) / std) ** 2)))
+    gap.action_bias_mm_master.append((1000.0 * (on_master.action7[:3] - demo[:3])).tolist())
+    gap.action_bias_mm_twin.append((1000.0 * (on_twin.action7[:3] - demo[:3])).tolist())
+    if on_master.gaze is not None:  # the same step with the foveae where the demonstrator looked
+        recorded = np.asarray(table.gaze[k], dtype=np.float64)
+        seen = policy.act(subtask, master_view, table.state7[k], wrench, gaze=recorded)
+        gap.action_bias_mm_recorded_gaze.append((1000.0 * (seen.action7[:3] - demo[:3])).tolist())
     gap.same_route.append(on_master.route == on_twin.route)
     if policy.subtasks[subtask]["route"] == "dual":
         pull = fovea_pull_mm(policy, subtask, master_view, table.state7[k], table.gaze[k], loaded.view_size)
@@ -212,6 +261,8 @@ def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap)
         half = GAZE_PX / 2
         gap.gaze_px_master.append(float(np.linalg.norm((on_master.gaze - recorded) * half, axis=-1).mean()))
         gap.gaze_px_twin.append(float(np.linalg.norm((on_twin.gaze - recorded) * half, axis=-1).mean()))
+        gap.gaze_bias_px_master.append(((on_master.gaze - recorded) * half).reshape(-1).tolist())
+        gap.gaze_bias_px_twin.append(((on_twin.gaze - recorded) * half).reshape(-1).tolist())
 
 
 def fovea_pull_mm(policy, subtask: str, view: torch.Tensor, state7, gaze, view_size: int) -> float | None:

@@ -62,6 +62,19 @@ def test_gap_drives_the_twin_along_a_validation_demonstration_and_scores_both_vi
         assert np.isclose(report["steps"]["GraspCap"]["action_sq_master"][k], expected, rtol=1e-5)
         gaze_px = np.linalg.norm((act.gaze - table_.gaze[k]) * 128, axis=-1).mean()
         assert np.isclose(report["steps"]["GraspCap"]["gaze_px_master"][k], gaze_px, rtol=1e-5)
+        # the signed errors: position action (mm) and gaze (px, x_l y_l x_r y_r), and the action again
+        # with the foveae cut at the recorded gaze
+        steps = report["steps"]["GraspCap"]
+        bias = 1000 * (act.action7[:3] - table_.action7[k][:3])
+        assert np.allclose(steps["action_bias_mm_master"][k], bias, rtol=1e-5, atol=1e-6)
+        assert np.allclose(steps["gaze_bias_px_master"][k], ((act.gaze - table_.gaze[k]) * 128).reshape(-1))
+        seen = loaded.policy.act("GraspCap", view, table_.state7[k], table_.wrench[k], gaze=table_.gaze[k])
+        bias = 1000 * (seen.action7[:3] - table_.action7[k][:3])
+        assert np.allclose(steps["action_bias_mm_recorded_gaze"][k], bias, rtol=1e-5, atol=1e-6)
+    summary = report["subtasks"]["GraspCap"]
+    for key in ("action_bias_mm_master", "action_bias_mm_twin", "action_bias_mm_recorded_gaze"):
+        assert np.allclose(summary[key], np.mean(report["steps"]["GraspCap"][key], axis=0), atol=1e-4)
+    assert len(summary["gaze_bias_px_twin"]) == 4 and "gaze bias, twin" in table
 
 
 def test_gap_refuses_bad_usage(tmp_path: Path, capsys) -> None:
