@@ -105,6 +105,15 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
     }
     weights, skipped = {}, []
     for spec in specs:
+        held = len(routes.get(spec.subtask, {}).get("members") or [None])
+        if held > profile.members(spec.subtask):
+            log.warning(
+                "%s holds an ensemble of %d for %s; fine-tuning trains its first %d (the best in the twin)",
+                version,
+                held,
+                spec.subtask,
+                profile.members(spec.subtask),
+            )
         built = spec.build(profile).items()
         for member, (role, net) in itertools.product(range(profile.members(spec.subtask)), built):
             net_name = spec.network_name(role, member)

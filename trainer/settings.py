@@ -50,7 +50,8 @@ class TrainerSettings:
     candidates_for: list[str] = field(default_factory=list)
     select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))
     # ... and also runs the best `keep_best` together (an ensemble: the robot acts on the mean of their
-    # actions), keeping them when they beat the best one alone (`m2r train --keep-best`).
+    # actions), keeping them when they beat the best one alone (`m2r train --keep-best`); the fine-tuning
+    # passes after it train the ensemble's first member only.
     keep_best: int = field(default=1, metadata=limits(min=1, max=64))
 
     def __post_init__(self) -> None:

@@ -102,6 +102,12 @@ def run(args: argparse.Namespace) -> int:
     from trainer.jobs import TrainRequest, metric_rows, publish_outcome, run_training
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.keep_best > args.candidates:
+        print(
+            f"m2r train: --keep-best ({args.keep_best}) exceeds --candidates ({args.candidates})",
+            file=sys.stderr,
+        )
+        return 2
     if args.epochs is not None and args.epochs < 1:
         print("m2r train: --epochs must be at least 1", file=sys.stderr)
         return 2

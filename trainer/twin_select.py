@@ -14,13 +14,17 @@ registry under the run's directory, loaded as the robot loads a version, and run
 hand-over of `trials` *training* episodes (services.robot.evaluate, the robot's default transition rule
 and limits), one subtask at a time, so the validation episodes stay untouched for `m2r eval`. Per
 subtask the candidate with the most successes is kept (the lowest seed on a tie) and written as the
-version's only set; the metrics record every candidate's count ("<subtask>.select/successes_<m>").
+version's one set of that subtask; the metrics record every candidate's count
+("<subtask>.select/successes_<m>").
 
 With `keep_best` N > 1 the N candidates with the most successes are also run together, as an ensemble
 (the robot acts on the mean of their chains' actions, trainer.policy), from the same hand-overs; the
 ensemble is kept when it succeeds more often than the best candidate alone (its members in the order of
 their counts, the best first), the best one alone otherwise ("<subtask>.select/ensemble_successes",
-"<subtask>.select/members": how many were kept, "<subtask>.select/member_<j>": which).
+"<subtask>.select/members": how many were kept, "<subtask>.select/member_<j>": which). The ensemble's
+one count is compared with the best of N counts, which noise lifts, so "strictly more" leans to the
+single set (also the cheaper one: one chain a step). Fine-tuning such a version trains its first
+member only (trainer.jobs.load_parent says so in the log).
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ log = logging.getLogger("m2r.trainer.twin_select")
 
 SCRATCH_POLICY = "candidates"
 
-# (the trained policy, its candidate set for `subtask` as member 0, the subtask) → successes
+# (a policy holding one candidate set for `subtask`, or an ensemble of several, the subtask) → successes
 Scorer = Callable[[TrainedPolicy, str], int]
 
 
@@ -55,11 +59,11 @@ def candidate_profile(profile: Profile, subtasks, candidates: int) -> Profile:
 
 
 def candidate(
-    trained: TrainedPolicy, subtask: str, member: int | list[int], profile: Profile
+    trained: TrainedPolicy, subtask: str, members: int | list[int], profile: Profile
 ) -> TrainedPolicy:
     """`subtask`'s networks of one member, named as a single set's, with their metrics; of several
     members (a list), named as an ensemble's in that order under `profile` with that ensemble."""
-    members = [member] if isinstance(member, int) else list(member)
+    members = [members] if isinstance(members, int) else list(members)
     spec = next(s for s in trained.specs if s.subtask == subtask)
     names = {
         spec.network_name(role, m): spec.network_name(role, j)

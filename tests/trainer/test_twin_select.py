@@ -10,9 +10,12 @@ import torch
 
 from services.cli.main import main as m2r_main
 from services.common.errors import ConfigError
-from tests.trainer.conftest import POLICY, copy_home
+from tests.trainer.conftest import POLICY, copy_home, normalization
 from tests.trainer.test_pipeline import SMOKE, data
-from trainer.pipeline import train_policy
+from trainer.jobs import TrainRequest, run_training
+from trainer.pipeline import publish_policy, train_policy
+from trainer.policy import Policy
+from trainer.profiles import get_profile
 from trainer.registry import signing, store
 from trainer.twin_select import candidate_profile, select_candidates
 
@@ -71,14 +74,17 @@ def test_only_the_named_subtasks_are_chosen_the_others_keep_their_one_set() -> N
     assert "GraspBottle.select/kept" not in chosen.metrics and chosen.metrics["Rotate.select/kept"] == 1
 
 
-def test_the_best_together_are_kept_as_an_ensemble_only_when_they_beat_the_best_alone() -> None:
+def test_the_best_together_are_kept_as_an_ensemble_only_when_they_beat_the_best_alone(tmp_path: Path) -> None:
     subtasks = {s: d for s, d in data(2).items() if s == "GraspCap"}
     trained = train_policy(subtasks, candidate_profile(SMOKE, subtasks, 4), epochs=1, progress=False)
     singles = [3, 7, 1, 7]
 
+    calls: list[int] = []  # the members of each set scored
+
     def scorer(together: int):
         def score(one, subtask: str) -> int:
             k = one.profile.members(subtask)
+            calls.append(k)
             if k == 1:  # a candidate alone: which one, from its local net's weights
                 local = one.networks["GraspCap.local"]
                 return singles[next(m for m in range(4) if trained.networks[_member("local", m)] is local)]
@@ -90,11 +96,13 @@ def test_the_best_together_are_kept_as_an_ensemble_only_when_they_beat_the_best_
         return score
 
     better = select_candidates(trained, SMOKE, 4, scorer(9), keep_best=2)
+    assert calls == [1, 1, 1, 1, 2]  # each candidate once, then the best two together once
     assert better.profile.members("GraspCap") == 2 and SMOKE.members("GraspCap") == 1
     assert better.networks["GraspCap.gaze.1"] is trained.networks[_member("gaze", 3)]
     m = better.metrics
     assert (m["GraspCap.select/ensemble_successes"], m["GraspCap.select/members"]) == (9, 2)
     assert (m["GraspCap.select/member_0"], m["GraspCap.select/member_1"]) == (1, 3)
+    assert m["GraspCap.select/kept"] == 1  # the best alone, whatever was kept
     assert m["GraspCap.local.1/best_epoch"] == trained.metrics[_member("local", 3) + "/best_epoch"]
     for together in (7, 2):  # a tie keeps the one set: it costs one chain a step, not two
         alone = select_candidates(trained, SMOKE, 4, scorer(together), keep_best=2)
@@ -103,6 +111,16 @@ def test_the_best_together_are_kept_as_an_ensemble_only_when_they_beat_the_best_
         assert not any(n.count(".") > 1 for n in alone.networks)
     with pytest.raises(ConfigError, match="--keep-best must be between 1 and --candidates"):
         select_candidates(trained, SMOKE, 4, scorer(9), keep_best=5)
+
+    # published, the version lists the members in that order and the robot's policy runs both chains
+    prov = store.Provenance(profile="smoke", calibration_version="calib-1")
+    path = publish_policy(better, tmp_path, POLICY, normalization=normalization().to_dict(), provenance=prov)
+    loaded = store.load_version(path, signing.trusted_keys(tmp_path / "keys"))
+    members = loaded.config["subtasks"]["GraspCap"]["members"]
+    assert [mm["local"] for mm in members] == ["GraspCap.local", "GraspCap.local.1"]
+    source = trained.networks[_member("local", 3)].state_dict()
+    assert all(torch.equal(loaded.weights["GraspCap.local.1"][k], v) for k, v in source.items())
+    assert Policy(loaded).members("GraspCap") == members
 
 
 def _member(role: str, m: int) -> str:
@@ -171,5 +189,23 @@ def test_m2r_train_refuses_candidates_it_cannot_train_or_choose(tmp_path: Path, 
     assert "none of Rotate is trained here" in capsys.readouterr().err
     assert m2r_main([*base, "--init-from", "latest"]) == 1
     assert "fine-tuning" in capsys.readouterr().err
-    assert m2r_main([*base, "--keep-best", "3"]) == 1
-    assert "--keep-best must be between 1 and --candidates (2), got 3" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="--keep-best must be between 1 and --candidates \\(2\\), got 3"):
+        run_training(TrainRequest(home=tmp_path, policy=POLICY, profile="smoke", candidates=2, keep_best=3))
+    assert m2r_main([*base, "--keep-best", "3"]) == 2  # bad usage, as --epochs 0
+    assert "--keep-best (3) exceeds --candidates (2)" in capsys.readouterr().err
+
+
+def test_a_run_is_chosen_from_again_without_training_when_only_the_choice_changes(
+    recorded_home: Path, tmp_path: Path
+) -> None:
+    """run_key names the run's checkpoints: the choice's settings leave it, what trains does not."""
+    from trainer.dataset.build import build_corpus
+    from trainer.jobs import run_key
+
+    home = copy_home(recorded_home, tmp_path / "home")
+    corpus = build_corpus(home, get_profile("smoke"), ("GraspBottle",))
+    base = dict(home=home, profile="smoke", subtasks=("GraspBottle",), candidates=3)
+    key = run_key(TrainRequest(**base, select_trials=2, keep_best=1), corpus, None)
+    assert run_key(TrainRequest(**base, select_trials=40, keep_best=3), corpus, None) == key
+    assert run_key(TrainRequest(**{**base, "candidates": 4}), corpus, None) != key
+    assert run_key(TrainRequest(**base, seed=1), corpus, None) != key
