@@ -71,6 +71,11 @@ def test_gap_drives_the_twin_along_a_validation_demonstration_and_scores_both_vi
         seen = loaded.policy.act("GraspCap", view, table_.state7[k], table_.wrench[k], gaze=table_.gaze[k])
         bias = 1000 * (seen.action7[:3] - table_.action7[k][:3])
         assert np.allclose(steps["action_bias_mm_recorded_gaze"][k], bias, rtol=1e-5, atol=1e-6)
+    steps = report["steps"]["GraspCap"]
+    n = len(steps["action_sq_master"])
+    assert len(steps["action_bias_mm_recorded_gaze"]) == len(steps["gaze_bias_px_twin"]) == n
+    # cut at the recorded gaze, not where the MDN looks: the actions differ on some step
+    assert steps["action_bias_mm_recorded_gaze"] != steps["action_bias_mm_master"]
     summary = report["subtasks"]["GraspCap"]
     for key in ("action_bias_mm_master", "action_bias_mm_twin", "action_bias_mm_recorded_gaze"):
         assert np.allclose(summary[key], np.mean(report["steps"]["GraspCap"][key], axis=0), atol=1e-4)
