@@ -246,10 +246,6 @@ def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap)
     gap.action_sq_twin.append(float(np.mean(((on_twin.action7 - demo) / std) ** 2)))
     gap.action_bias_mm_master.append((1000.0 * (on_master.action7[:3] - demo[:3])).tolist())
     gap.action_bias_mm_twin.append((1000.0 * (on_twin.action7[:3] - demo[:3])).tolist())
-    if on_master.gaze is not None:  # the same step with the foveae where the demonstrator looked
-        recorded = np.asarray(table.gaze[k], dtype=np.float64)
-        seen = policy.act(subtask, master_view, table.state7[k], wrench, gaze=recorded)
-        gap.action_bias_mm_recorded_gaze.append((1000.0 * (seen.action7[:3] - demo[:3])).tolist())
     gap.same_route.append(on_master.route == on_twin.route)
     if policy.subtasks[subtask]["route"] == "dual":
         pull = fovea_pull_mm(policy, subtask, master_view, table.state7[k], table.gaze[k], loaded.view_size)
@@ -263,6 +259,8 @@ def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap)
         gap.gaze_px_twin.append(float(np.linalg.norm((on_twin.gaze - recorded) * half, axis=-1).mean()))
         gap.gaze_bias_px_master.append(((on_master.gaze - recorded) * half).reshape(-1).tolist())
         gap.gaze_bias_px_twin.append(((on_twin.gaze - recorded) * half).reshape(-1).tolist())
+        seen = policy.act(subtask, master_view, table.state7[k], wrench, gaze=recorded)  # where they looked
+        gap.action_bias_mm_recorded_gaze.append((1000.0 * (seen.action7[:3] - demo[:3])).tolist())
 
 
 def fovea_pull_mm(policy, subtask: str, view: torch.Tensor, state7, gaze, view_size: int) -> float | None:
