@@ -52,13 +52,14 @@ def fresh_version(profile_name: str, seed: int = 0) -> FreshVersion:
     )
 
 
-def inputs(profile_name: str, seed: int = 0):
-    """(view (E,3,V,V) in [0,1], state7 (7,), wrench (T,12)) of the profile's sizes."""
+def inputs(profile_name: str, subtask: str | None = None, seed: int = 0):
+    """(view (E,3,V,V) in [0,1], state7 (7,), wrench (T,12)) of the profile's sizes (`subtask`'s own view
+    size where the profile gives it one)."""
     import torch
 
     from trainer.profiles import get_profile
 
-    p = get_profile(profile_name)
+    p = get_profile(profile_name).for_subtask(subtask)
     g = torch.Generator().manual_seed(seed)
     view = torch.rand(2, 3, p.view_size, p.view_size, generator=g)
     state7 = np.array([0.45, -0.1, 0.3, 3.1, 0.05, 0.2, 0.06])

@@ -45,9 +45,9 @@ def measure(profile: str, steps: int, device: str = "cpu") -> list[dict]:
     from trainer.policy import Policy
 
     policy = Policy(fresh_version(profile), device=device)
-    view, state7, wrench = inputs(profile)
     out = []
     for subtask in SUBTASKS:
+        view, state7, wrench = inputs(profile, subtask)
         for _ in range(5):
             policy.act(subtask, view, state7, wrench)
         with FlopCounterMode(display=False) as counter:
@@ -85,7 +85,6 @@ def route_flops(profile: str) -> dict[tuple[str, str], float]:
     from trainer.policy import Policy
 
     policy = Policy(fresh_version(profile))
-    view, state7, wrench = inputs(profile)
     out = {}
     saved = tp.LOCAL_THRESHOLD
     try:
@@ -96,6 +95,7 @@ def route_flops(profile: str) -> dict[tuple[str, str], float]:
             ("Rotate", None),
         ):
             tp.LOCAL_THRESHOLD = saved if threshold is None else threshold
+            view, state7, wrench = inputs(profile, subtask)
             with FlopCounterMode(display=False) as counter:
                 action = policy.act(subtask, view, state7, wrench)
             out[(subtask, action.route)] = float(counter.get_total_flops())

@@ -78,7 +78,7 @@ def bench_route(robot, loaded, subtask: str, steps: int, warmup: int, threshold:
             t_r = time.perf_counter_ns()
             obs = robot.observe()
             t0 = time.perf_counter_ns()
-            views = view_tensor(obs, loaded.view_size, arm_mask=loaded.mask_for(subtask))
+            views = view_tensor(obs, loaded.view_size_for(subtask), arm_mask=loaded.mask_for(subtask))
             t1 = time.perf_counter_ns()
             action = loaded.policy.act(subtask, views, obs.state7[arm], wrench_input(obs.wrench))
             t2 = time.perf_counter_ns()

@@ -2,8 +2,9 @@
 
 Per subtask the route recorded in the version's config.json (from trainer.policy_spec) decides the chain:
 
-The view comes at the version's view_size; the gaze MDN and the no-gaze net see it area-averaged to
-global_size, the foveae are cut from the view itself (trainer.profiles).
+The view comes at the subtask's view_size (the version's, unless the profile gave the subtask its own:
+Profile.subtask_views); the gaze MDN and the no-gaze net see it area-averaged to global_size, the foveae
+(fovea_size, likewise per subtask) are cut from the view itself (trainer.profiles).
 
     global   gaze MDN → fovea → global-action net(fovea, state, gaze)
     dual     gaze MDN → fovea → classifier: local → local-action net(fovea), global → global-action net
@@ -53,6 +54,7 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
                 "networks": {role: s.network_name(role) for role in s.roles},
                 **profile.action_target(s.subtask).config(),
                 **_members(s, profile.members(s.subtask)),
+                **_image(profile, s.subtask),
             }
             for s in specs
         },
@@ -66,6 +68,14 @@ def policy_config(specs: list[SubtaskSpec], profile: Profile) -> dict[str, Any]:
         "arm_mask": profile.arm_mask.to_config(),
         "profile": profile.name,
     }
+
+
+def _image(profile: Profile, subtask: str) -> dict[str, int]:
+    """The subtask's own view and fovea sizes where they are not the version's; nothing otherwise."""
+    scoped = profile.for_subtask(subtask)
+    if scoped is profile:
+        return {}
+    return {"view_size": scoped.view_size, "fovea_size": scoped.fovea_size}
 
 
 def _members(spec: SubtaskSpec, k: int) -> dict[str, Any]:
@@ -96,9 +106,23 @@ class Policy:
         self.fovea_size = int(config["image"]["fovea_size"])
         # versions from before view_size cut their foveae from the global view
         self.view_size = int(config["image"].get("view_size", self.global_size))
+        for subtask in self.subtasks:
+            view, fovea = self.view_size_for(subtask), self.fovea_size_for(subtask)
+            if view % self.global_size or fovea > view:
+                raise ConfigError(
+                    f"{model_version.path}: {subtask}'s {view} px view cannot give the {self.global_size} px "
+                    f"global view and a {fovea} px fovea"
+                )
         self.device = torch.device(device)
         self.nets = {n: m.to(self.device) for n, m in model_version.build_all().items()}
         self.norm = Normalization.from_dict(model_version.normalization)
+
+    def view_size_for(self, subtask: str) -> int:
+        """px of the view `subtask` takes (its own where the version gives it one)."""
+        return int(self.subtasks[subtask].get("view_size", self.view_size))
+
+    def fovea_size_for(self, subtask: str) -> int:
+        return int(self.subtasks[subtask].get("fovea_size", self.fovea_size))
 
     def _stat(self, subtask: str, key: str) -> str:
         """The normalisation stat for `key`: the subtask's own ("GraspCap/state", written by
@@ -126,18 +150,21 @@ class Policy:
         gaze: np.ndarray | None = None,
         route: str | None = None,
     ) -> Action:
-        """One step. view (E, 3, V, V) float in [0, 1] (V = view_size); state7 (7,) raw; wrench (T, 12)
-        raw. For diagnosis (services.robot.gap): `gaze` (E, 2), normalised, cuts the foveae there instead of
-        where the gaze MDN looks; `route` "local" or "global" overrides a dual subtask's classifier."""
+        """One step. view (E, 3, V, V) float in [0, 1] (V = view_size_for(subtask)); state7 (7,) raw; wrench
+        (T, 12) raw. For diagnosis (services.robot.gap): `gaze` (E, 2), normalised, cuts the foveae there
+        instead of where the gaze MDN looks; `route` "local" or "global" overrides a dual subtask's
+        classifier."""
         if subtask not in self.subtasks:
             raise ConfigError(
                 f"version {self.version} has no policy for {subtask!r}; has {', '.join(self.subtasks)}"
             )
         spec = self.subtasks[subtask]
-        v = self.view_size
+        v = self.view_size_for(subtask)
         view = view.to(self.device, torch.float32)[None]  # (1, E, 3, V, V)
         if view.shape[-2:] != (v, v):
-            raise ValueError(f"the view must be {v}×{v} px for this version, got {tuple(view.shape[-2:])}")
+            raise ValueError(
+                f"{subtask}'s view must be {v}×{v} px for this version, got {tuple(view.shape[-2:])}"
+            )
         whole = global_from_view(view, self.global_size)  # (1, E, 3, G, G)
         state = self.norm.normalize(
             self._stat(subtask, K.STATE), torch.as_tensor(encode10(state7), dtype=torch.float32)[None]
@@ -179,7 +206,7 @@ class Policy:
             return net["no_gaze"](whole, state, ft), route, None, None
         if gaze is None:
             gaze = net["gaze"].predict(whole)  # (1, E, 2)
-        fovea = foveate(view, gaze, self.fovea_size)  # (1, E, 3, F, F)
+        fovea = foveate(view, gaze, int(spec.get("fovea_size", self.fovea_size)))  # (1, E, 3, F, F)
         if route == "dual":
             p_local = torch.sigmoid(net["classifier"](fovea)).item()
             route = chosen or ("local" if p_local > LOCAL_THRESHOLD else "global")

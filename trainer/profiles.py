@@ -31,6 +31,9 @@ profiles also train the gaze MDN with a squared-error term on its mean beside th
 A profile may train a subtask's networks K times from K seeds and have the robot act on the mean of the
 K chains' actions (`ensemble`, trainer.pipeline and trainer.policy; ours; none does: measured in the
 README).
+A profile may give a subtask its own view and fovea sizes (`subtask_views`; ours): its foveae are cut from
+a sharper view than the others' while its global view stays global_size; the version records them per
+subtask and the robot decodes that subtask's views at its size (trainer.policy).
 `network_config(kind)` turns a profile into a network's config dataclass.
 """
 
@@ -39,6 +42,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from services.common.errors import ConfigError
+from services.common.task import SUBTASKS
 from trainer.action_target import DEFAULT_GOAL_STEP_M, ActionTarget
 from trainer.dataset.arm_mask import ArmMask
 from trainer.dataset.augment import GazeViews, IdleSteps, StateNoise
@@ -100,6 +104,9 @@ class Profile:
     # ours: the subtasks whose views have both arms painted out by their kinematics, in training and on the
     # robot alike (trainer.dataset.arm_mask); none by default
     arm_mask: ArmMask = field(default_factory=ArmMask)
+    # ours: (subtask, view_size, fovea_size): that subtask's foveae are cut at these sizes instead of the
+    # profile's (its global view stays global_size); none by default
+    subtask_views: tuple[tuple[str, int, int], ...] = ()
 
     def __post_init__(self) -> None:
         if self.view_size % self.global_size or not self.fovea_size <= self.view_size:
@@ -110,6 +117,21 @@ class Profile:
         for subtask, k in self.ensemble:
             if k < 1:
                 raise ConfigError(f"profile {self.name!r}: {subtask}'s ensemble needs a member, got {k}")
+        for subtask, *_ in self.subtask_views:
+            if subtask not in SUBTASKS:
+                raise ConfigError(f"profile {self.name!r}: subtask_views names unknown subtask {subtask!r}")
+            self.for_subtask(subtask)  # checks its sizes as a profile's
+
+    def for_subtask(self, subtask: str | None) -> Profile:
+        """This profile at `subtask`'s image sizes (subtask_views), itself where it has none."""
+        sizes = {s: (v, f) for s, v, f in self.subtask_views}
+        if subtask not in sizes:
+            return self
+        view, fovea = sizes[subtask]
+        try:
+            return replace(self, view_size=view, fovea_size=fovea, subtask_views=())
+        except ConfigError as e:
+            raise ConfigError(f"{e} (its {subtask} views)") from None
 
     def components(self, subtask: str | None) -> int:
         """How many mixture components `subtask`'s action nets predict (0: one action)."""
@@ -130,7 +152,10 @@ class Profile:
 
     def network_config(self, kind: str, *, with_wrench: bool = False, subtask: str | None = None):
         """The config of network `kind` at this profile's sizes (`with_wrench`: no_gaze for Rotate), for
-        `subtask`'s nets where the profile treats subtasks differently (action_components)."""
+        `subtask`'s nets where the profile treats subtasks differently (action_components, subtask_views)."""
+        scoped = self.for_subtask(subtask)
+        if scoped is not self:
+            return scoped.network_config(kind, with_wrench=with_wrench, subtask=subtask)
         if kind == "gaze_mdn":
             return GazeMDNConfig(
                 image_size=self.global_size,

@@ -201,12 +201,12 @@ def measure_gap(
     report = GapReport(loaded.version, [r.episode_uid for r in records], {s: SubtaskGap() for s in subtasks})
     std = {s: _action_std(policy, s) for s in subtasks}
     for record in records:
-        ep = load_episode(Path(home), record, loaded.view_size, loaded.profile)
+        eps = {v: load_episode(Path(home), record, v) for v in {loaded.view_size_for(s) for s in SUBTASKS}}
         with TwinRobot(record.bottle.upper(), control_hz=rate_hz) as robot:
             robot.begin_episode(int(record.seed))
             for subtask in SUBTASKS:  # every subtask is driven, so the scene is the demonstration's
                 table = episode_steps(
-                    ep,
+                    eps[loaded.view_size_for(subtask)],
                     subtask,
                     rate_hz=rate_hz,
                     window=loaded.wrench_window,
@@ -239,7 +239,7 @@ def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap)
     master_view = torch.from_numpy(table.frames[table.frame_index[k]]).to(torch.float32) / 255.0
     wrench = table.wrench[k] if table.wrench.size else None
     on_master = policy.act(subtask, master_view, table.state7[k], wrench)
-    twin_view = view_tensor(obs, loaded.view_size, arm_mask=loaded.mask_for(subtask))
+    twin_view = view_tensor(obs, loaded.view_size_for(subtask), arm_mask=loaded.mask_for(subtask))
     on_twin = policy.act(subtask, twin_view, table.state7[k], wrench)
     demo = table.action7[k]
     gap.action_sq_master.append(float(np.mean(((on_master.action7 - demo) / std) ** 2)))
@@ -248,7 +248,8 @@ def _one_step(policy, subtask, table, k, obs, arm, std, loaded, gap: SubtaskGap)
     gap.action_bias_mm_twin.append((1000.0 * (on_twin.action7[:3] - demo[:3])).tolist())
     gap.same_route.append(on_master.route == on_twin.route)
     if policy.subtasks[subtask]["route"] == "dual":
-        pull = fovea_pull_mm(policy, subtask, master_view, table.state7[k], table.gaze[k], loaded.view_size)
+        view_size = loaded.view_size_for(subtask)
+        pull = fovea_pull_mm(policy, subtask, master_view, table.state7[k], table.gaze[k], view_size)
         if pull is not None:
             gap.fovea_pull_mm.append(pull)
     gap.state_error_mm.append(float(np.abs(obs.state7[arm][:3] - table.state7[k][:3]).max() * 1000))

@@ -74,6 +74,7 @@ class LoadedPolicy:
     arm_mask: object = None  # trainer.dataset.arm_mask.ArmMask the version's views were masked with
     # the subtasks whose networks read the F/T rows (the paper's: Rotate's force net)
     wrench_subtasks: tuple[str, ...] = ("Rotate",)
+    view_sizes: dict[str, int] = field(default_factory=dict)  # subtask → its own view px, where not view_size
 
     @classmethod
     def from_model_version(
@@ -102,11 +103,16 @@ class LoadedPolicy:
             wrench_history=int(config.get("wrench_history", 0)),
             arm_mask=_arm_mask(mv, config),
             wrench_subtasks=tuple(s for s, spec in policy.subtasks.items() if spec.get("uses_wrench")),
+            view_sizes={s: policy.view_size_for(s) for s in policy.subtasks},
         )
 
     def check_robot(self, spec, period_s: float) -> None:
         """ConfigError when a robot with observation spec `spec` cannot feed this version at period_s."""
         WrenchInput.for_policy(self, spec, period_s)
+
+    def view_size_for(self, subtask: str) -> int:
+        """px of the view `subtask`'s networks take (trainer.profiles.Profile.subtask_views)."""
+        return self.view_sizes.get(subtask, self.view_size)
 
     def mask_for(self, subtask: str):
         """The arm mask the version's `subtask` views go through, None when they are not masked."""
@@ -336,7 +342,7 @@ class PolicyRuntime:
                 sent = robot.hold("stale_wrench")  # frozen forces would steer the force net blind
             else:
                 arm = policy.arms.get(subtask, ACTING_ARM[subtask])
-                views = view_tensor(obs, policy.view_size, arm_mask=policy.mask_for(subtask))
+                views = view_tensor(obs, policy.view_size_for(subtask), arm_mask=policy.mask_for(subtask))
                 t1 = time.perf_counter_ns()
                 action = policy.policy.act(subtask, views, obs.state7[arm], window)
                 infer_ms = (time.perf_counter_ns() - t1) / 1e6

@@ -40,9 +40,9 @@ def test_gap_drives_the_twin_along_a_validation_demonstration_and_scores_both_vi
     loaded = LoadedPolicy.from_model_version(mv)
     with Catalog.open_readonly(home) as catalog:
         records = [catalog.get(uid) for uid in report["episodes"]]
-    eps = [load_episode(home, r, loaded.view_size, loaded.profile) for r in records]
     window = dict(window=loaded.wrench_window, history=loaded.wrench_history)
     for subtask in ("GraspBottle", "GraspCap", "Rotate"):
+        eps = [load_episode(home, r, loaded.view_size_for(subtask)) for r in records]
         n = sum(len(episode_steps(ep, subtask, rate_hz=10.0, **window)) for ep in eps)
         steps = report["steps"][subtask]
         assert report["subtasks"][subtask]["steps"] == n == len(steps["action_sq_master"]) > 0

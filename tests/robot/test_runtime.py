@@ -341,10 +341,45 @@ def test_every_ablation_runs_its_own_route(tmp_path, ablation: str, routes: dict
         wrench_input = WrenchInput.for_policy(loaded, robot.observation_spec, 0.1)
         for subtask, expected in routes.items():
             obs = robot.observe()
-            views = view_tensor(obs, loaded.view_size)
+            views = view_tensor(obs, loaded.view_size_for(subtask))
             arm = loaded.arms[subtask]
             action = loaded.policy.act(subtask, views, obs.state7[arm], wrench_input(obs.wrench))
             assert action.route in expected and action.action7.shape == (7,)
+
+
+def test_the_runtime_renders_each_subtask_at_its_own_view_size(home, monkeypatch) -> None:
+    """A version whose GraspCap cuts its foveae from a sharper view (Profile.subtask_views) gets the twin's
+    views at 64² for GraspCap and at the version's 32² for the others, through the same decoder."""
+    from services.robot import runtime as runtime_mod
+    from services.robot.runtime import LoadedPolicy, view_tensor
+    from services.robot.transitions import SubtaskTracker
+    from services.robot.twin import TwinRobot
+    from tests.robot.conftest import smoke_version
+    from trainer.profiles import get_profile
+    from trainer.registry import signing, store
+
+    path = smoke_version(home, profile=get_profile("smoke", subtask_views=(("GraspCap", 64, 32),)))
+    loaded = LoadedPolicy.from_model_version(store.load_version(path, signing.trusted_keys(home / "keys")))
+    assert [loaded.view_size_for(s) for s in ("GraspBottle", "GraspCap", "Rotate")] == [32, 64, 32]
+    seen = []
+    act = loaded.policy.act
+    loaded.policy.act = lambda subtask, views, *a: seen.append(views.clone()) or act(subtask, views, *a)
+
+    class OneStepEach(SubtaskTracker):  # untrained nets grasp nothing: every subtask gets one step
+        def update(self, state7, gap_m):
+            self.steps += 1
+            return self._advance("grasped" if self.subtask != "Rotate" else "rotated")
+
+    monkeypatch.setattr(runtime_mod, "SubtaskTracker", OneStepEach)
+    steps = []
+    with TwinRobot("A") as robot:
+        robot.begin_episode(5)
+        PolicyRuntime(robot, loaded).run_episode(on_step=steps.append)
+    assert [s.subtask for s in steps] == ["GraspBottle", "GraspCap", "Rotate"]
+    for views, step in zip(seen, steps, strict=True):
+        size = 64 if step.subtask == "GraspCap" else 32
+        assert tuple(views.shape) == (2, 3, size, size)
+        assert torch.equal(views, view_tensor(step.observation, size))
 
 
 def test_a_masked_version_sees_the_twin_with_its_arms_painted_out(home) -> None:

@@ -189,7 +189,7 @@ def test_epochs_read_the_decode_cache_not_the_jpegs(
     home = copy_home(recorded_home, tmp_path / "home")
     first = build_corpus(home, SMOKE, ("GraspBottle",))
     for r in episodes_of(home):
-        assert cache_path(home, r.sha256, "smoke").is_file()
+        assert cache_path(home, r.sha256, SMOKE.view_size).is_file()
 
     def no_decoding(*_args, **_kwargs):
         raise AssertionError("decoded a shard although its cache is there")
@@ -199,10 +199,34 @@ def test_epochs_read_the_decode_cache_not_the_jpegs(
     assert torch.equal(first.train["GraspBottle"].frames, second.train["GraspBottle"].frames)
     assert torch.equal(first.train["GraspBottle"].action, second.train["GraspBottle"].action)
     record = episodes_of(home)[0]
-    path = cache_path(home, record.sha256, "smoke")
+    path = cache_path(home, record.sha256, SMOKE.view_size)
     assert load_cache(path, record.sha256, SMOKE.view_size) is not None
     assert load_cache(path, record.sha256, 64) is None  # another image size: rebuilt, not misread
     assert load_cache(path, "ff" * 32, SMOKE.view_size) is None
+
+
+def test_a_subtask_with_its_own_view_size_gets_sharper_foveae_from_its_own_cache(
+    recorded_home: Path, tmp_path: Path
+) -> None:
+    """Profile.subtask_views: GraspCap's foveae are cut from a 64² view while GraspBottle keeps the
+    profile's 32²; both see the same 32² global view, each size decoded once into its own cache file."""
+    home = copy_home(recorded_home, tmp_path / "home")
+    profile = get_profile("smoke", subtask_views=(("GraspCap", 64, 32),))
+    corpus = build_corpus(home, profile, ("GraspBottle", "GraspCap"))
+    for subtask, (view, fovea) in {"GraspBottle": (32, 16), "GraspCap": (64, 32)}.items():
+        ds = corpus.train[subtask]
+        assert tuple(ds.views.shape[-2:]) == (view, view)
+        item = K.to_model(ds[len(ds) // 2], "cpu")
+        assert tuple(item[K.FOVEA].shape) == (2, 3, fovea, fovea)
+        assert tuple(item[K.GLOBAL_VIEW].shape) == (2, 3, 32, 32)
+    for r in episodes_of(home):
+        assert cache_path(home, r.sha256, 32).is_file() and cache_path(home, r.sha256, 64).is_file()
+    # the global view of a sharp frame is the plain frame's (block means of the same decode, ±1 level)
+    plain = build_corpus(home, SMOKE, ("GraspCap",)).train["GraspCap"]
+    sharp = corpus.train["GraspCap"]
+    assert len(plain) == len(sharp)
+    a, b = (K.to_model(d[3], "cpu")[K.GLOBAL_VIEW] for d in (plain, sharp))
+    assert (a - b).abs().max() <= 2 / 255
 
 
 def test_aborted_episodes_are_left_out_and_a_changed_shard_is_refused_and_named(

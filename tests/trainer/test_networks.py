@@ -490,6 +490,23 @@ def test_every_profile_builds_every_subtask(name: str) -> None:
     assert get_profile(name, epochs=1).epochs == 1
 
 
+def test_a_subtask_may_have_its_own_view_and_fovea_sizes() -> None:
+    p = get_profile("smoke", subtask_views=(("GraspCap", 64, 32),))
+    cap, bottle = p.for_subtask("GraspCap"), p.for_subtask("GraspBottle")
+    assert (cap.view_size, cap.fovea_size, cap.global_size) == (64, 32, 32) and bottle is p
+    assert p.network_config("local_action", subtask="GraspCap").fovea_size == 32
+    assert p.network_config("classifier", subtask="GraspCap").fovea_size == 32
+    assert p.network_config("global_action", subtask="GraspBottle").fovea_size == 16
+    assert p.network_config("gaze_mdn", subtask="GraspCap").image_size == 32  # the global view stays
+    nets = subtask_spec("GraspCap").build(p)
+    out = nets["local"](torch.rand(1, 2, 3, 32, 32))
+    assert out.shape == (1, 7)
+    with pytest.raises(ConfigError, match=r"multiple of the global view.*its GraspCap views"):
+        get_profile("smoke", subtask_views=(("GraspCap", 48, 16),))
+    with pytest.raises(ConfigError, match="unknown subtask 'Pour'"):
+        get_profile("smoke", subtask_views=(("Pour", 64, 32),))
+
+
 def test_a_profile_whose_view_cannot_make_its_global_view_is_refused() -> None:
     assert get_profile("paper").view_size == 256 and get_profile("cpu", view_size=128).view_size == 128
     with pytest.raises(ConfigError, match="multiple of the global view"):

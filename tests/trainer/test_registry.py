@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from services.cli import main as cli
+from services.common.errors import ConfigError
 from services.kinematics.state import encode10
 from tests.trainer.conftest import POLICY, make_version
 from trainer.policy import Policy
@@ -262,6 +263,33 @@ def test_a_version_with_a_sharper_view_cuts_its_foveae_from_it(home: Path) -> No
     # a version written before view_size existed cuts its foveae from the global view
     del mv.config["image"]["view_size"]
     assert Policy(mv).view_size == 32
+
+
+def test_a_version_whose_graspcap_has_its_own_view_size_takes_each_subtask_at_its_size(home: Path) -> None:
+    from trainer.networks.foveation import foveate, global_from_view
+    from trainer.profiles import get_profile
+
+    profile = get_profile("smoke", subtask_views=(("GraspCap", 64, 32),))
+    path = make_version(home, subtasks=("GraspBottle", "GraspCap"), profile=profile)
+    mv = store.load_version(path, trusted(home))
+    assert mv.config["subtasks"]["GraspCap"]["view_size"] == 64
+    assert "view_size" not in mv.config["subtasks"]["GraspBottle"]  # the version's, as before
+    policy = Policy(mv)
+    assert (policy.view_size_for("GraspBottle"), policy.fovea_size_for("GraspBottle")) == (32, 16)
+    assert (policy.view_size_for("GraspCap"), policy.fovea_size_for("GraspCap")) == (64, 32)
+    state7 = np.array([0.4, 0.1, 0.2, 3.1, 0.0, 1.5, 0.04])
+    view = torch.rand(2, 3, 64, 64)
+    out = policy.act("GraspCap", view, state7, route="local")
+    gaze = policy.nets["GraspCap.gaze"].predict(global_from_view(view[None], 32))
+    raw = policy.nets["GraspCap.local"](foveate(view[None], gaze, 32))  # a 32² fovea of the 64² view
+    expected = policy.norm.denormalize("action", raw)[0].detach().numpy()
+    assert np.allclose(out.action7, expected, atol=1e-6)
+    assert policy.act("GraspBottle", torch.rand(2, 3, 32, 32), state7).action7.shape == (7,)
+    with pytest.raises(ValueError, match="GraspCap's view must be 64×64"):
+        policy.act("GraspCap", torch.rand(2, 3, 32, 32), state7)
+    mv.config["subtasks"]["GraspCap"]["fovea_size"] = 96  # a config that cannot run is refused on load
+    with pytest.raises(ConfigError, match="GraspCap's 64 px view"):
+        Policy(mv)
 
 
 @pytest.mark.parametrize("ablation", ["none", "no-gaze"])

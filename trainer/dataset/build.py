@@ -173,17 +173,16 @@ class Corpus:
 
 
 def load_streams(
-    home: Path, records: Sequence[EpisodeRecord], profile: Profile, *, use_cache: bool, progress: bool
+    home: Path, records: Sequence[EpisodeRecord], view_size: int, *, use_cache: bool, progress: bool
 ) -> tuple[dict[str, EpisodeStreams], dict[str, str]]:
-    """The episodes that decode, and for each one that does not, why: one damaged shard is left out
-    (and named) instead of failing every training run that would include it."""
+    """The episodes that decode (at `view_size`), and for each one that does not, why: one damaged shard
+    is left out (and named) instead of failing every training run that would include it."""
     out, unreadable = {}, {}
-    bar = tqdm(records, desc="episodes (decode/cache)", unit="ep", disable=not progress, leave=False)
+    bar = tqdm(records, desc=f"episodes (decode/cache, {view_size}px)", unit="ep", disable=not progress,
+               leave=False)  # fmt: skip
     for record in bar:
         try:
-            out[record.episode_uid] = load_episode(
-                home, record, profile.view_size, profile.name, use_cache=use_cache
-            )
+            out[record.episode_uid] = load_episode(home, record, view_size, use_cache=use_cache)
         except DatasetError as e:
             log.warning("episode %s left out: %s", record.episode_uid, e)
             unreadable[record.episode_uid] = str(e)
@@ -216,12 +215,17 @@ def build_corpus(
     records = catalog_episodes(home, uids)
     if not records:
         raise DatasetError(f"no committed episodes in the catalog under {home}")
-    streams, unreadable = load_streams(home, records, profile, use_cache=use_cache, progress=progress)
-    if not streams:
+    scoped = {s: profile.for_subtask(s) for s in subtasks}  # each subtask at its own image sizes
+    by_size: dict[int, dict[str, EpisodeStreams]] = {}
+    unreadable: dict[str, str] = {}
+    for size in sorted({p.view_size for p in scoped.values()}):
+        by_size[size], bad = load_streams(home, records, size, use_cache=use_cache, progress=progress)
+        unreadable.update(bad)
+    if len(unreadable) == len(records):
         first = next(iter(unreadable.items()))
         raise DatasetError(f"none of the {len(records)} committed episodes is readable (first: {first[1]})")
     notes: list[str] = [f"{uid}: left out, unreadable: {why}" for uid, why in unreadable.items()]
-    uid_list = [r.episode_uid for r in records if r.episode_uid in streams]
+    uid_list = [r.episode_uid for r in records if r.episode_uid not in unreadable]
     train_uids, val_uids = split_episodes(uid_list, profile.val_fraction, seed)
     per_split: dict[str, dict[str, list[StepTable]]] = {s: {"train": [], "val": []} for s in subtasks}
     phases: dict[str, dict[str, list[np.ndarray]]] = {s: {"train": [], "val": []} for s in subtasks}
@@ -232,7 +236,8 @@ def build_corpus(
     for uid in uid_list:
         split = "val" if uid in val_set else "train"
         for subtask, spec in specs.items():
-            table = episode_steps(streams[uid], subtask, rate_hz=rate_hz, window=profile.wrench_window,
+            streams = by_size[scoped[subtask].view_size][uid]
+            table = episode_steps(streams, subtask, rate_hz=rate_hz, window=profile.wrench_window,
                                   history=profile.wrench_history, max_age_s=max_age_s,
                                   arm_mask=profile.arm_mask,
                                   goal_horizon_s=targets[subtask].goal_horizon_s)  # fmt: skip
@@ -252,7 +257,7 @@ def build_corpus(
     for note in notes:
         log.info("%s", note)
     tables = {
-        s: {k: concat(v, s, profile.view_size, profile.wrench_rows) for k, v in d.items()}
+        s: {k: concat(v, s, scoped[s].view_size, profile.wrench_rows) for k, v in d.items()}
         for s, d in per_split.items()
     }
     for s in subtasks:
@@ -276,7 +281,7 @@ def build_corpus(
             out[s] = StepDataset(
                 table,
                 normalization,
-                profile.fovea_size,
+                scoped[s].fovea_size,
                 phase,
                 known,
                 global_size=profile.global_size,

@@ -1,15 +1,16 @@
 """One recorded episode as arrays: every stream decoded once, images at the profile's view_size, cached.
 
-    streams = load_episode(home, record, view_size, profile)   # the cache, else the shard (then cached)
+    streams = load_episode(home, record, view_size)   # the cache, else the shard (then cached)
 
 `EpisodeStreams` holds each stream on its own capture clock (capture_mono_ns: the station's monotonic
 clock, sim time for simulated rigs); trainer.dataset.steps aligns them at the control rate. Nothing here
-depends on the control rate, the F/T window or the labels, so one cache file serves every such setting:
+depends on the control rate, the F/T window, the labels or the profile but for its view size, so one cache
+file per view size serves every such setting (a profile whose subtasks see different view sizes reads two):
 
-    M2R_HOME/cache/<shard sha256>-<profile>.safetensors      (safetensors: arrays + a string map, no pickle)
+    M2R_HOME/cache/<shard sha256>-<view size>px.safetensors   (safetensors: arrays + a string map, no pickle)
 
 A cache file is written to a temp name and renamed, so a reader sees a whole file or none; it is rebuilt
-when its format, image size or shard digest does not match (a profile whose image size changed).
+when its format, image size or shard digest does not match.
 """
 
 from __future__ import annotations
@@ -238,8 +239,8 @@ _ARRAYS = (
 )  # fmt: skip
 
 
-def cache_path(home: Path, sha256: str, profile: str) -> Path:
-    return Path(home) / CACHE_DIR / f"{sha256}-{profile}.safetensors"
+def cache_path(home: Path, sha256: str, view_size: int) -> Path:
+    return Path(home) / CACHE_DIR / f"{sha256}-{view_size}px.safetensors"
 
 
 def save_cache(path: Path, ep: EpisodeStreams) -> None:
@@ -307,10 +308,10 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def load_episode(home: Path, record, view_size: int, profile: str, *, use_cache: bool = True):
+def load_episode(home: Path, record, view_size: int, *, use_cache: bool = True):
     """The episode of a catalog record (services.ingest.catalog.EpisodeRecord) at `view_size`: from the
     cache when it fits, else decoded from its shard and cached."""
-    path = cache_path(home, record.sha256, profile)
+    path = cache_path(home, record.sha256, view_size)
     if use_cache:
         cached = load_cache(path, record.sha256, view_size)
         if cached is not None:

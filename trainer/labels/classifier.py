@@ -55,13 +55,15 @@ def classifier_dir(home: Path) -> Path:
 
 
 def episode_table(home: Path, record: EpisodeRecord, profile: Profile, rate_hz: float) -> StepTable | None:
-    """The episode's GraspCap steps (None when it has no GraspCap span)."""
-    ep = load_episode(home, record, profile.view_size, profile.name)
+    """The episode's GraspCap steps (None when it has no GraspCap span), at the profile's GraspCap views."""
+    profile = profile.for_subtask(LABELLED_SUBTASK)
+    ep = load_episode(home, record, profile.view_size)
     table = episode_steps(ep, LABELLED_SUBTASK, rate_hz=rate_hz, window=profile.wrench_window)
     return table if table is not None and len(table) else None
 
 
 def _dataset(tables: list[StepTable], phases: list[np.ndarray], profile: Profile) -> StepDataset:
+    profile = profile.for_subtask(LABELLED_SUBTASK)
     table = concat(tables, LABELLED_SUBTASK, profile.view_size, profile.wrench_window)
     norm = fit_normalization({LABELLED_SUBTASK: table})  # unused by the classifier (fovea only)
     phases_all, known = np.concatenate(phases), np.ones(len(table), bool)
@@ -116,7 +118,7 @@ def train_classifier(
         _dataset([tables[u] for u in val_uids], [phases[u] for u in val_uids], profile) if val_uids else None
     )
     seed_everything(seed)
-    net = build_network("classifier", profile.network_config("classifier"))
+    net = build_network("classifier", profile.network_config("classifier", subtask=LABELLED_SUBTASK))
     cfg = LoopConfig(
         epochs=profile.epochs,
         lr=profile.lr,
@@ -182,6 +184,12 @@ def auto_label(home: Path, *, replace_auto: bool = True, batch_size: int = 256) 
     home = Path(home)
     net, meta = load_classifier(home)
     profile = get_profile(meta["profile"])
+    fovea = profile.for_subtask(LABELLED_SUBTASK).fovea_size
+    if net.config.fovea_size != fovea:
+        raise DatasetError(
+            f"the label classifier under {classifier_dir(home)} takes {net.config.fovea_size} px foveae, "
+            f"profile {profile.name!r} cuts {fovea} px ones now: run `m2r label train` again"
+        )
     rate_hz = float(meta["rate_hz"])
     classifier = {k: meta[k] for k in ("profile", "rate_hz", "created_wall_ns", "trained_on")}
     results = []
