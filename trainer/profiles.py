@@ -2,10 +2,12 @@
 
     paper  the paper's setup (256² global view, 128² fovea, 300 epochs, RAdam lr 3e-5, weight decay 0.01);
            for GPUs. The paper gives no batch size; 64 per process is ours.
-    cpu    64² global / 32² fovea, narrower CNNs, 20 epochs, for a full policy (all subtasks) in under an
-           hour on 2 CPU cores for ~2·10⁴ steps (one-thread training rates measured on the loaded shared
-           machine: gaze MDN 550-750, global 600-1300, local 260-400, force 900-1400, classifier
-           2000-4000 samples/s: ~25 min). lr 1e-3: at the paper's 3e-5 twenty epochs barely learn.
+    cpu    64² global / 32² fovea (GraspCap's: 64² of a 128² view, `subtask_views`), narrower CNNs, 20
+           epochs, for a full policy (all subtasks) in under an hour on 2 CPU cores for ~2·10⁴ steps
+           (one-thread training rates measured on the loaded shared machine: gaze MDN 550-750, global
+           600-1300, local 260-400, force 900-1400, classifier 2000-4000 samples/s: ~25 min with 32²
+           foveae everywhere; GraspCap's nets at 64² foveae: local 66, global 220, classifier 400
+           samples/s, ~18 min more per candidate). lr 1e-3: at the paper's 3e-5 twenty epochs barely learn.
     smoke  32² / 16², tiny widths, 2 epochs: the whole pipeline in about a minute, for tests.
 
 Two image sizes: `view_size`, the camera view the foveae are cropped from (decoded once, cached), and
@@ -281,6 +283,11 @@ PROFILES: dict[str, Profile] = {
         # the height check). GraspBottle (`--until GraspBottle`) stays plain: 49/50 plain, 30/50 masked
         # (the right gripper's top is painted over as it reaches the bottle)
         arm_mask=ArmMask(subtasks=("GraspCap", "Rotate")),
+        # GraspCap's foveae: 64² of a 128² view (2.3 mm a pixel at the cap, not 4.6), GraspBottle and Rotate
+        # keep 32² of 64². The whole task, 50 trials from the validation starts (split of seed 0, 3 GraspCap
+        # candidates, README): 98 / 94 / 90 % against 98 / 78 / 72 % with 32² GraspCap foveae (10
+        # candidates); every subtask at 64² of 128²: 54 / 48 / 44 % (GraspBottle tilted the bottle)
+        subtask_views=(("GraspCap", 128, 64),),
         transformer_d_model=32,
         transformer_heads=4,
         transformer_layers=2,

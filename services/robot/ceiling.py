@@ -134,6 +134,7 @@ def demonstrator_ceiling(
     config: EvalConfig | None = None,
     *,
     calibration_waypoints: int = 40,
+    progress=None,
 ) -> dict:
     """What imitation could reach at best from these starts, cumulative success per subtask:
 
@@ -142,6 +143,8 @@ def demonstrator_ceiling(
                   (services.sim.replay: the paper's robot reproducing encoder values)
     runtime       its demonstrations as a DemonstrationOracle through this robot's runtime at the control
                   rate: the safety clamps, the IK, the subtask rule (no networks)
+
+    `progress()` is called after each start.
     """
     from services.robot.twin import TwinRobot
     from services.sim.replay import TwinReplayer
@@ -160,6 +163,8 @@ def demonstrator_ceiling(
             oracle = LoadedPolicy("oracle", demos.oracle(recording), 32, 1, "none", "oracle", {})
             runtime = PolicyRuntime(robot, oracle, rule=config.rule, control_hz=config.control_hz)
             rows["runtime"].append(run_trial(i, start, robot, runtime)[0].cumulative)
+            if progress is not None:
+                progress()
     n = max(1, len(starts))
     out: dict = {"trials": len(starts)}
     for key, results in rows.items():

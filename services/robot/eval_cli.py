@@ -173,7 +173,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.ceiling:
         from services.robot.ceiling import demonstrator_ceiling
 
-        evaluation.ceiling = demonstrator_ceiling(args.bottle, starts, config)
+        with tqdm(total=len(starts), desc=f"ceiling bottle {args.bottle}", file=sys.stderr) as bar:
+            evaluation.ceiling = demonstrator_ceiling(args.bottle, starts, config, progress=bar.update)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(evaluation.to_json() + "\n")
     table = evaluation.to_markdown()

@@ -188,7 +188,9 @@ def test_the_table_shows_the_ceiling_rows_next_to_the_papers() -> None:
 def test_the_demonstrations_through_this_runtime_grasp_bottle_and_cap() -> None:
     """The subtask rule, the clamps and the twin executing the scripted demonstrator's own trajectories."""
     starts = E.trial_starts(None, Path("/nonexistent"), "A", 4, 0)
-    ceiling = C.demonstrator_ceiling("A", starts)
+    done = []
+    ceiling = C.demonstrator_ceiling("A", starts, progress=lambda: done.append(1))
+    assert len(done) == 4  # one tick a start
     assert ceiling["master"]["Rotate"] == 1.0 and ceiling["twin_replay"]["Rotate"] == 1.0
     assert ceiling["runtime"]["GraspBottle"] == 1.0 and ceiling["runtime"]["GraspCap"] >= 0.75
 
