@@ -4,7 +4,7 @@ Every network's `loss(batch)` and the inference `Policy` read these keys; datase
 synthetic in tests) produce them. B = batch, E = eyes (2: left, right), T = F/T window length.
 
     global_view  (B, E, 3, G, G) float32 in [0, 1]   the stereo global views (G = profile.global_size)
-    fovea        (B, E, 3, F, F) float32 in [0, 1]   the crops around `gaze` (F = profile.fovea_size)
+    fovea        (B, E, 3, F, F) float32 in [0, 1]   the crops around `gaze` (F = the subtask's fovea_size)
 
 A dataset may hand the images over as stored, uint8 in [0, 255]: `to_model(batch, device, reads)` moves a
 batch to the device and makes the images float in [0, 1] there, only the keys a network `reads` (a

@@ -15,6 +15,7 @@ mapped to raw Δ state and renormalised with the candidate's stats: both are sco
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
@@ -28,7 +29,10 @@ from trainer import batch as K
 from trainer.dataset.torch_data import StepDataset, resolve_stat
 from trainer.normalization import Normalization
 from trainer.pipeline import SubtaskData
+from trainer.policy import image_sizes
 from trainer.policy_spec import SubtaskSpec
+
+log = logging.getLogger("m2r.trainer.evaluate")
 
 ACTION_KINDS = ("global_action", "local_action", "force_net", "no_gaze")
 
@@ -159,11 +163,26 @@ def evaluate_networks(
 
 def evaluate_version(version, specs: list[SubtaskSpec], data: Mapping[str, SubtaskData]) -> dict[str, float]:
     """A loaded registry version (trainer.registry.store.ModelVersion) scored on `data`'s validation
-    steps; networks of kinds the version lacks are skipped."""
-    networks = {name: version.build(name) for name in version.network_names}
+    steps; networks of kinds the version lacks are skipped, and so are a subtask's networks when the
+    version took that subtask's views at other sizes (its profile's sizes changed, subtask_views)."""
+    other_sizes = {
+        s.subtask for s in specs if not _same_image(version.config, s.subtask, data[s.subtask].val)
+    }
+    for subtask in sorted(other_sizes):
+        log.info("%s: version %s took its views at other sizes; its networks are not compared", subtask,
+                 version.version)  # fmt: skip
+    names = [n for n in version.network_names if n.split(".", 1)[0] not in other_sizes]
+    networks = {name: version.build(name) for name in names}
     return evaluate_networks(
         networks, specs, data, normalization=Normalization.from_dict(version.normalization)
     )
+
+
+def _same_image(config: Mapping, subtask: str, val: StepDataset | None) -> bool:
+    """Whether a version's `subtask` networks took views and foveae of the sizes `val` holds."""
+    if val is None:
+        return True
+    return image_sizes(config, subtask) == (int(val.views.shape[-1]), int(val.fovea_size))
 
 
 @dataclass

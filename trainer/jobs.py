@@ -34,12 +34,14 @@ from trainer.evaluate import ACTION_KINDS, baseline_metrics
 from trainer.networks import network_record
 from trainer.normalization import Normalization
 from trainer.pipeline import TrainedPolicy, publish_policy, train_policy
+from trainer.policy import image_sizes
 from trainer.policy_spec import SUBTASKS, SubtaskSpec, subtask_spec
 from trainer.profiles import Profile, get_profile
 from trainer.registry import aliases, signing, store
 from trainer.twin_select import SCRATCH_POLICY, TwinScorer, candidate_profile, select_candidates
 
 log = logging.getLogger("m2r.trainer.jobs")
+WHOLE_VIEW_KINDS = ("gaze_mdn", "no_gaze")  # the nets that see the global view, not a fovea
 
 RUNS_DIR = "runs"
 DEFAULT_POLICY = "bottle-cap"
@@ -103,6 +105,13 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
         if ActionTarget.from_config(routes.get(s.subtask, {})).learnt
         != profile.action_target(s.subtask).learnt
     }
+    # the nets that read a subtask's foveae start fresh when its view changed size: they saw the scene at
+    # another scale (the gaze MDN sees the global view, whose size is the profile's)
+    rescaled = {
+        s.subtask
+        for s in specs
+        if image_sizes(loaded.config, s.subtask)[0] != profile.for_subtask(s.subtask).view_size
+    }
     weights, skipped = {}, []
     for spec in specs:
         held = len(routes.get(spec.subtask, {}).get("members") or [None])
@@ -122,7 +131,11 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
             same = record is not None and {k: record[k] for k in ("kind", "config")} == json.loads(
                 json.dumps(fresh)
             )
-            if same and not (spec.subtask in retargeted and net.kind in ACTION_KINDS):
+            if (
+                same
+                and not (spec.subtask in retargeted and net.kind in ACTION_KINDS)
+                and not (spec.subtask in rescaled and net.kind not in WHOLE_VIEW_KINDS)
+            ):
                 weights[net_name] = loaded.weights[net_name]
             else:
                 skipped.append(net_name)

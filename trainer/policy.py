@@ -78,6 +78,14 @@ def _image(profile: Profile, subtask: str) -> dict[str, int]:
     return {"view_size": scoped.view_size, "fovea_size": scoped.fovea_size}
 
 
+def image_sizes(config: dict[str, Any], subtask: str) -> tuple[int, int]:
+    """(view px, fovea px) a version's config gives `subtask` (its own, else the version's; versions from
+    before view_size cut their foveae from the global view)."""
+    image, spec = config["image"], config.get("subtasks", {}).get(subtask, {})
+    view = spec.get("view_size", image.get("view_size", image["global_size"]))
+    return int(view), int(spec.get("fovea_size", image["fovea_size"]))
+
+
 def _members(spec: SubtaskSpec, k: int) -> dict[str, Any]:
     """An ensemble's networks, member by member (member 0's are "networks"); nothing for a single set."""
     if k == 1:
@@ -101,6 +109,7 @@ class Policy:
         if "subtasks" not in config:
             raise ConfigError(f"{model_version.path}: config.json has no subtask routing")
         self.version = model_version.version
+        self.config = config
         self.subtasks: dict[str, dict[str, Any]] = config["subtasks"]
         self.global_size = int(config["image"]["global_size"])
         self.fovea_size = int(config["image"]["fovea_size"])
@@ -119,10 +128,10 @@ class Policy:
 
     def view_size_for(self, subtask: str) -> int:
         """px of the view `subtask` takes (its own where the version gives it one)."""
-        return int(self.subtasks[subtask].get("view_size", self.view_size))
+        return image_sizes(self.config, subtask)[0]
 
     def fovea_size_for(self, subtask: str) -> int:
-        return int(self.subtasks[subtask].get("fovea_size", self.fovea_size))
+        return image_sizes(self.config, subtask)[1]
 
     def _stat(self, subtask: str, key: str) -> str:
         """The normalisation stat for `key`: the subtask's own ("GraspCap/state", written by
@@ -183,7 +192,8 @@ class Policy:
             gaze = torch.as_tensor(np.asarray(gaze), dtype=torch.float32, device=self.device)[None]
         # An ensemble's members each run the whole chain; the robot acts on the mean of their outputs.
         members = self.members(subtask)
-        steps = [self._chain(spec, nets, view, whole, state, ft, gaze, route) for nets in members]
+        fovea = self.fovea_size_for(subtask)
+        steps = [self._chain(spec, nets, view, whole, state, ft, gaze, route, fovea) for nets in members]
         out = torch.stack([o for o, *_ in steps]).mean(dim=0)
         predicted = self.norm.denormalize(self._stat(subtask, K.ACTION), out.cpu())[0].numpy()
         action = ActionTarget.from_config(spec).step(state7, predicted)
@@ -197,7 +207,7 @@ class Policy:
             float(np.mean(p_locals)) if p_locals else None,
         )
 
-    def _chain(self, spec, nets, view, whole, state, ft, gaze, chosen):
+    def _chain(self, spec, nets, view, whole, state, ft, gaze, chosen, fovea_size):
         """One member's networks (role → name in `nets`) on one step: (normalised action, route, gaze,
         the classifier's p(local) or None). `gaze` given: the foveae are cut there; `chosen`: the route."""
         net = {role: self.nets[name] for role, name in nets.items()}
@@ -206,7 +216,7 @@ class Policy:
             return net["no_gaze"](whole, state, ft), route, None, None
         if gaze is None:
             gaze = net["gaze"].predict(whole)  # (1, E, 2)
-        fovea = foveate(view, gaze, int(spec.get("fovea_size", self.fovea_size)))  # (1, E, 3, F, F)
+        fovea = foveate(view, gaze, fovea_size)  # (1, E, 3, F, F)
         if route == "dual":
             p_local = torch.sigmoid(net["classifier"](fovea)).item()
             route = chosen or ("local" if p_local > LOCAL_THRESHOLD else "global")

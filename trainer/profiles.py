@@ -107,7 +107,8 @@ class Profile:
     # robot alike (trainer.dataset.arm_mask); none by default
     arm_mask: ArmMask = field(default_factory=ArmMask)
     # ours: (subtask, view_size, fovea_size): that subtask's foveae are cut at these sizes instead of the
-    # profile's (its global view stays global_size); none by default
+    # profile's (its global view stays global_size; overriding view_size/fovea_size leaves it); none by
+    # default
     subtask_views: tuple[tuple[str, int, int], ...] = ()
 
     def __post_init__(self) -> None:
@@ -119,6 +120,9 @@ class Profile:
         for subtask, k in self.ensemble:
             if k < 1:
                 raise ConfigError(f"profile {self.name!r}: {subtask}'s ensemble needs a member, got {k}")
+        named = [subtask for subtask, *_ in self.subtask_views]
+        if len(set(named)) != len(named):
+            raise ConfigError(f"profile {self.name!r}: subtask_views names a subtask twice: {named}")
         for subtask, *_ in self.subtask_views:
             if subtask not in SUBTASKS:
                 raise ConfigError(f"profile {self.name!r}: subtask_views names unknown subtask {subtask!r}")

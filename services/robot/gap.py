@@ -22,10 +22,11 @@ minus the recorded one, per image coordinate of each eye (px at 256²; the two e
 disparity, that is the depth the foveae are cut at).
 
 For a subtask with a local net it also reports how much that net steers to the fovea's centre rather than
-to what the fovea shows: on the master's view, its fovea cut FOVEA_SHIFT_PX pixels (of the version's view)
-beside the recorded gaze, in each of ±x and ±y, against cut at the gaze; the mean change of its position
-action, mm. A net that steered only by the scene would not move (the scene did not), one that steered
-only to the centre would move by the shift's size on the table.
+to what the fovea shows: on the master's view, its fovea cut FOVEA_SHIFT_PX pixels (of the subtask's view:
+at 128² half the distance on the table of a 64² view's) beside the recorded gaze, in each of ±x and ±y,
+against cut at the gaze; the mean change of its position action, mm. A net that steered only by the scene
+would not move (the scene did not), one that steered only to the centre would move by the shift's size on
+the table.
 """
 
 from __future__ import annotations

@@ -221,12 +221,13 @@ def test_a_subtask_with_its_own_view_size_gets_sharper_foveae_from_its_own_cache
         assert tuple(item[K.GLOBAL_VIEW].shape) == (2, 3, 32, 32)
     for r in episodes_of(home):
         assert cache_path(home, r.sha256, 32).is_file() and cache_path(home, r.sha256, 64).is_file()
-    # the global view of a sharp frame is the plain frame's (block means of the same decode, ±1 level)
+    # the global view of a sharp frame is the plain frame's: the block means of a 64² decode against a 32²
+    # decode of the same JPEG, a few levels apart at most
     plain = build_corpus(home, SMOKE, ("GraspCap",)).train["GraspCap"]
     sharp = corpus.train["GraspCap"]
     assert len(plain) == len(sharp)
-    a, b = (K.to_model(d[3], "cpu")[K.GLOBAL_VIEW] for d in (plain, sharp))
-    assert (a - b).abs().max() <= 2 / 255
+    levels = (plain.frames.float() - sharp.frames.float()).abs()
+    assert levels.mean() < 0.5 and levels.max() <= 4, (levels.mean(), levels.max())
 
 
 def test_aborted_episodes_are_left_out_and_a_changed_shard_is_refused_and_named(

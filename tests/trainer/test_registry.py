@@ -380,3 +380,20 @@ def test_cli_asks_for_a_policy_when_there_are_several(home: Path, capsys) -> Non
     assert models(home, "show", "1") == 2
     assert "pick one with --policy" in capsys.readouterr().err
     assert models(home, "show", "1", "--policy", POLICY, "--json") == 0
+
+
+def test_fine_tuning_across_a_change_of_a_subtasks_view_size_starts_its_fovea_nets_afresh(home: Path) -> None:
+    """The same 16² fovea cut from a 64² view instead of a 32² one shows the scene at half the scale: the
+    nets that read it start fresh, the gaze MDN (which sees the unchanged global view) and the other
+    subtasks' nets are fine-tuned from the parent."""
+    from trainer.jobs import load_parent
+    from trainer.policy_spec import policy_specs
+
+    subtasks = ("GraspBottle", "GraspCap")
+    make_version(home, subtasks=subtasks)
+    specs = policy_specs("none", subtasks)
+    assert not load_parent(home, POLICY, "latest", get_profile("smoke"), specs).skipped
+    sharper = get_profile("smoke", subtask_views=(("GraspCap", 64, 16),))
+    parent = load_parent(home, POLICY, "latest", sharper, specs)
+    assert sorted(parent.skipped) == ["GraspCap.classifier", "GraspCap.global", "GraspCap.local"]
+    assert {"GraspCap.gaze", "GraspBottle.gaze", "GraspBottle.global"} == set(parent.weights)

@@ -260,6 +260,7 @@ def build_corpus(
         s: {k: concat(v, s, scoped[s].view_size, profile.wrench_rows) for k, v in d.items()}
         for s, d in per_split.items()
     }
+    del by_size, per_split  # the decoded episodes at every size: the tables now hold what is used
     for s in subtasks:
         if not len(tables[s]["train"]):
             raise DatasetError(f"{s}: no training steps (episodes: {len(uid_list)}; {'; '.join(notes[-3:])})")

@@ -56,7 +56,7 @@ class EpisodeStreams:
 
     episode_uid: str
     sha256: str
-    view_size: int  # px, square: frames are (S, E, 3, V, V) (the profile's view_size)
+    view_size: int  # px, square: frames are (S, E, 3, V, V) (a subtask's view size, Profile.for_subtask)
     frames_t_ns: np.ndarray  # (S,) int64
     frames: np.ndarray  # (S, E, 3, G, G) uint8, RGB, eyes in trainer.batch.EYES order
     joints_t_ns: np.ndarray  # (J,) int64

@@ -2,9 +2,9 @@
 
 Images stay uint8 in memory (the global views once per stereo frame, the foveae once per step, cropped
 around the recorded gaze from the table's views, which may be sharper than the global views: the
-profile's view_size) and leave as uint8: trainer.batch.to_model makes float32 in [0, 1] of the ones a
-network reads, on its device; state, action and wrench are normalised
-once at construction with the stats named "<subtask>/state", "<subtask>/action", "<subtask>/wrench".
+subtask's view_size, Profile.for_subtask) and leave as uint8: trainer.batch.to_model makes float32 in
+[0, 1] of the ones a network reads, on its device; state, action and wrench are normalised once at
+construction with the stats named "<subtask>/state", "<subtask>/action", "<subtask>/wrench".
 """
 
 from __future__ import annotations
