@@ -505,6 +505,8 @@ def test_a_subtask_may_have_its_own_view_and_fovea_sizes() -> None:
         get_profile("smoke", subtask_views=(("GraspCap", 48, 16),))
     with pytest.raises(ConfigError, match="unknown subtask 'Pour'"):
         get_profile("smoke", subtask_views=(("Pour", 64, 32),))
+    with pytest.raises(ConfigError, match="names a subtask twice"):
+        get_profile("smoke", subtask_views=(("GraspCap", 64, 32), ("GraspCap", 64, 16)))
 
 
 def test_a_profile_whose_view_cannot_make_its_global_view_is_refused() -> None:
