@@ -94,7 +94,8 @@ class TrainOutcome:
 def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: list[SubtaskSpec]) -> Parent:
     """The version to fine-tune from: its weights for each network whose kind and config equal what this
     profile builds (others start fresh), and its normalisation stats. A subtask whose gripper target
-    changed (trainer.action_target) starts its action nets and its action stats fresh."""
+    changed (trainer.action_target) starts its action nets and its action stats fresh; one whose view
+    changed size (Profile.subtask_views) starts the nets that read its foveae fresh."""
     root = store.models_root(home)
     version = aliases.resolve(root, policy, name)
     loaded = store.load_version(store.policy_dir(root, policy) / version, signing.trusted_keys(home / "keys"))
