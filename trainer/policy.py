@@ -109,14 +109,13 @@ class Policy:
         if "subtasks" not in config:
             raise ConfigError(f"{model_version.path}: config.json has no subtask routing")
         self.version = model_version.version
-        self.config = config
         self.subtasks: dict[str, dict[str, Any]] = config["subtasks"]
         self.global_size = int(config["image"]["global_size"])
         self.fovea_size = int(config["image"]["fovea_size"])
         # versions from before view_size cut their foveae from the global view
         self.view_size = int(config["image"].get("view_size", self.global_size))
-        for subtask in self.subtasks:
-            view, fovea = self.view_size_for(subtask), self.fovea_size_for(subtask)
+        self.sizes = {s: image_sizes(config, s) for s in self.subtasks}  # (view, fovea) px per subtask
+        for subtask, (view, fovea) in self.sizes.items():
             if view % self.global_size or fovea > view:
                 raise ConfigError(
                     f"{model_version.path}: {subtask}'s {view} px view cannot give the {self.global_size} px "
@@ -128,10 +127,10 @@ class Policy:
 
     def view_size_for(self, subtask: str) -> int:
         """px of the view `subtask` takes (its own where the version gives it one)."""
-        return image_sizes(self.config, subtask)[0]
+        return self.sizes[subtask][0]
 
     def fovea_size_for(self, subtask: str) -> int:
-        return image_sizes(self.config, subtask)[1]
+        return self.sizes[subtask][1]
 
     def _stat(self, subtask: str, key: str) -> str:
         """The normalisation stat for `key`: the subtask's own ("GraspCap/state", written by
