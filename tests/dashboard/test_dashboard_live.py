@@ -146,6 +146,7 @@ def _decode(png: bytes) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
 
 
+@pytest.mark.slow  # ~40 s: make test-slow
 @pytest.mark.skipif(
     find_chromium() is None, reason="chromium is not installed (Debian: apt-get install chromium)"
 )

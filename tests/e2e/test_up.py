@@ -6,6 +6,8 @@ import json
 import os
 import subprocess
 
+import pytest
+
 from services.ingest.catalog import Catalog
 from tests.conftest import REPO, free_port, m2r_command
 
@@ -32,6 +34,7 @@ def test_a_bounded_local_fleet_records_and_stops_cleanly(tmp_path) -> None:
         assert (tmp_path / "logs" / f"{name}.log").exists()
 
 
+@pytest.mark.slow  # ~40 s: make test-slow
 def test_a_bounded_run_records_trains_evaluates_and_prints_the_table(tmp_path) -> None:
     args = ["up", "--masters", "2", "--episodes", "2", "--pace", "0", "--port", str(free_port())]
     args += ["--no-dashboard", "--exit-when-done", "--profile", "smoke", "--trials", "2"]
