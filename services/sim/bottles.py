@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from services.sim.mjcf import sub
 
@@ -52,57 +52,51 @@ class BottleSpec:
         return self.cap_centre_height_m + self.cap_height_m / 2
 
 
+_A = BottleSpec(
+    name="A",
+    body_shape="cylinder",
+    body_half_width_m=0.034,
+    body_height_m=0.13,
+    shoulder_half_width_m=0.024,
+    shoulder_height_m=0.03,
+    neck_radius_m=0.012,
+    neck_height_m=0.016,
+    cap_radius_m=0.015,
+    cap_height_m=0.02,
+    mass_kg=0.35,
+    body_rgba=(0.55, 0.75, 0.92, 1),
+    label_rgb=((0.95, 0.95, 0.95), (0.15, 0.35, 0.75)),
+    label_builtin="gradient",
+    cap_rgba=(0.96, 0.96, 0.94, 1),
+)
 BOTTLES: dict[str, BottleSpec] = {
-    "A": BottleSpec(
-        "A",
-        "cylinder",
-        0.034,
-        0.13,
-        0.024,
-        0.03,
-        0.012,
-        0.016,
-        0.015,
-        0.02,
-        0.35,
-        (0.55, 0.75, 0.92, 1),
-        ((0.95, 0.95, 0.95), (0.15, 0.35, 0.75)),
-        "gradient",
-        (0.96, 0.96, 0.94, 1),
+    "A": _A,
+    # A's shape and size; another colour and label texture
+    "B": replace(
+        _A,
+        name="B",
+        body_rgba=(0.55, 0.85, 0.55, 1),
+        label_rgb=((0.95, 0.85, 0.20), (0.85, 0.20, 0.15)),
+        label_builtin="checker",
+        cap_rgba=(0.85, 0.15, 0.12, 1),
     ),
-    "B": BottleSpec(
-        "B",
-        "cylinder",
-        0.034,
-        0.13,
-        0.024,
-        0.03,
-        0.012,
-        0.016,
-        0.015,
-        0.02,
-        0.35,
-        (0.55, 0.85, 0.55, 1),
-        ((0.95, 0.85, 0.20), (0.85, 0.20, 0.15)),
-        "checker",
-        (0.85, 0.15, 0.12, 1),
-    ),
+    # another size, cross-section, cap and texture
     "C": BottleSpec(
-        "C",
-        "box",
-        0.029,
-        0.12,
-        0.021,
-        0.025,
-        0.014,
-        0.014,
-        0.0175,
-        0.018,
-        0.30,
-        (0.95, 0.62, 0.25, 1),
-        ((0.25, 0.25, 0.30), (0.95, 0.95, 0.90)),
-        "checker",
-        (0.15, 0.30, 0.80, 1),
+        name="C",
+        body_shape="box",
+        body_half_width_m=0.029,
+        body_height_m=0.12,
+        shoulder_half_width_m=0.021,
+        shoulder_height_m=0.025,
+        neck_radius_m=0.014,
+        neck_height_m=0.014,
+        cap_radius_m=0.0175,
+        cap_height_m=0.018,
+        mass_kg=0.30,
+        body_rgba=(0.95, 0.62, 0.25, 1),
+        label_rgb=((0.25, 0.25, 0.30), (0.95, 0.95, 0.90)),
+        label_builtin="checker",
+        cap_rgba=(0.15, 0.30, 0.80, 1),
     ),
 }
 
