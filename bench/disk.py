@@ -33,9 +33,10 @@ from bench.template import Replayer, Template, ensure
 
 
 def _messages(rep: Replayer, episodes: int):
-    """Each episode's messages as the writer gets them: ("add", channel, seq32, wall, payload) for data
-    streams (services/ingest/batch.py stores those with `add`), ("write", stream, payload, message, seq,
-    wall) for the rest."""
+    """Each episode's messages as the writer gets them: (True, (channel, seq32, wall, payload)) for data
+    streams (services/ingest/batch.py stores those with `add`), (False, (stream, payload, message, seq,
+    wall)) for the rest (`write`). The loop that replays them costs one test and one call a message, as
+    the ingest's own loop does: no list is built per message on the timed side."""
     from services.ingest.mcap_records import STREAM_CHANNEL
     from services.ingest.validate import HEADER_ONLY_STREAMS, decode_payload
 
@@ -48,15 +49,15 @@ def _messages(rep: Replayer, episodes: int):
             m = decode_payload(stream, payload)
             seq, wall = m.header.seq, m.header.capture_wall_ns
             if stream in HEADER_ONLY_STREAMS:
-                msgs.append(("add", STREAM_CHANNEL[stream], seq & 0xFFFFFFFF, wall, payload))
+                msgs.append((True, (STREAM_CHANNEL[stream], seq & 0xFFFFFFFF, wall, payload)))
             else:
-                msgs.append(("write", stream, payload, m, seq, wall))
+                msgs.append((False, (stream, payload, m, seq, wall)))
         out.append((uid, msgs))
     return out
 
 
 def _payload_bytes(episodes) -> int:
-    return sum(len(m[4] if m[0] == "add" else m[2]) for _, msgs in episodes for m in msgs)
+    return sum(len(args[3] if is_add else args[1]) for _, msgs in episodes for is_add, args in msgs)
 
 
 def _io_cpu_s() -> float:
@@ -107,8 +108,11 @@ def write_mcap(
     for uid, msgs in episodes:
         w = ShardWriter(partial_path(directory, "disk", uid), chunk_bytes=chunk_bytes)
         add, write = w.add, w.write
-        for how, *args in msgs:
-            (add if how == "add" else write)(*args)
+        for is_add, args in msgs:
+            if is_add:
+                add(*args)
+            else:
+                write(*args)
         final = final_path(directory, "disk", uid)
         if commits is None:
             finished.append(w.finish({"bench": "disk"}, final))
@@ -260,6 +264,16 @@ def main() -> None:
         "threaded: the threads overlap C work (CRC32, zstd, SHA-256, writes, fsync) that releases the GIL, "
         "but each has to take the GIL back after every such call, so the Python of every stage (the framing "
         "per message on the writing thread, the joins and the index records per chunk) runs one at a time."
+    )
+    plain_rates = [shard_bytes / t / 1e6 for t in plain_t]
+    report.note(
+        f"The baseline is the device as the runs found it: the plain write + fsync of the same bytes ran at "
+        f"{min(plain_rates):,.0f}-{max(plain_rates):,.0f} MB/s over these runs (a virtual disk behind the "
+        "host's cache; its rate has ranged from under 200 MB/s to nearly 2 GB/s within an hour on this "
+        f"machine), while the writer's threads need {w_cpu + i_cpu + c_cpu:.3f} CPU-s per run "
+        f"({(w_cpu + i_cpu + c_cpu) / mcap_s:.1f} of the 2 cores over its {mcap_s:.3f} s; the writing "
+        f"thread alone {w_cpu:.3f} s, a ceiling of {shard_bytes / w_cpu / 1e6:,.0f} MB/s): where the device "
+        "is fast the ratio measures the writer's CPU (framing, CRC32, zstd, SHA-256), not the disk."
     )
     if mcap_s > plain_s / 0.80:
         python_share = sum(
