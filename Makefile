@@ -49,8 +49,8 @@ test: lint
 test-slow: setup
 	$(PY) -m pytest -m slow
 
-# Benchmarks, each beside its baseline in the same run (bench/run.py), written to docs/benchmarks.md;
-# never part of `make test`.
+# Benchmarks, each beside its baseline in the same run (bench/run.py), written to docs/benchmarks.md (the
+# quick run to var/bench/benchmarks-quick.md); never part of `make test`.
 bench: setup
 	$(PY) -m bench.run
 

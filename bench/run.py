@@ -1,6 +1,6 @@
 """Run m2r's benchmarks, each beside its baseline, and write docs/benchmarks.md.
 
-    .venv/bin/python -m bench.run [--quick] [--only NAME[,NAME]] [--out docs/benchmarks.md] [--keep]
+    .venv/bin/python -m bench.run [--quick] [--only NAME[,NAME]] [--out FILE.md] [--keep]
 
 Benchmarks, in order (each runs as its own process group, stopped on timeout):
 
@@ -14,8 +14,10 @@ Benchmarks, in order (each runs as its own process group, stopped on timeout):
     learning_loop  commit → the robot running a version trained on it (the whole fleet)
 
 Every result line prints the figure, its baseline and ratio, its target and MET/MISSED. --quick takes a
-few minutes; the full run sweeps further and repeats more. With --only, nothing is written unless --out
-is given. The markdown is commit-ready: tables, the exact command, the machine and its load.
+few minutes; the full run sweeps further and repeats more. The full run writes docs/benchmarks.md (the
+committed results); --quick writes var/bench/benchmarks-quick.md, so a quick look never replaces them;
+with --only, nothing is written unless --out is given. The markdown is commit-ready: tables, the exact
+command, the machine and its load.
 """
 
 from __future__ import annotations
@@ -52,14 +54,21 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="a few minutes instead of the full sweep")
     p.add_argument("--only", help=f"comma-separated subset of: {', '.join(NAMES)}")
-    p.add_argument("--out", type=Path, help="markdown to write (default docs/benchmarks.md unless --only)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="markdown to write (default: docs/benchmarks.md; with --quick var/bench/benchmarks-quick.md; "
+        "with --only none)",
+    )
     p.add_argument("--keep", action="store_true", help="keep the scratch directory (logs, shards)")
     args = p.parse_args()
     selected = NAMES if not args.only else [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = [n for n in selected if n not in NAMES]
     if unknown:
         p.error(f"unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(NAMES)}")
-    out = args.out if args.out is not None else (None if args.only else REPO / "docs" / "benchmarks.md")
+    out = args.out
+    if out is None and not args.only:
+        out = REPO / ("var/bench/benchmarks-quick.md" if args.quick else "docs/benchmarks.md")
     command = (
         "python -m bench.run"
         + (" --quick" if args.quick else "")
