@@ -27,7 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --episodes: once all are in, train a policy, evaluate it in the twin, print the table",
     )
     parser.add_argument(
-        "--profile", choices=("cpu", "smoke", "paper"), default="cpu", help="--exit-when-done"
+        "--profile",
+        choices=("cpu", "smoke", "paper"),
+        default="cpu",
+        help="--exit-when-done: the training profile (default cpu)",
     )
     parser.add_argument(
         "--trials", type=int, default=10, help="--exit-when-done: evaluation trials (default 10)"
