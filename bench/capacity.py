@@ -6,13 +6,17 @@ back, speaking the delivery protocol (spool queryable, Acks). One real ingest (p
 takes them all through one router. A point N is sustained when:
 
     zero loss      every episode committed complete, no duplicates, in the catalog
-    latency        publish→stored p99 < 200 ms (stamped by the station at put, read after the ingest's
-                   store; the message completing an episode includes its commit) and end→Ack p99 < 200 ms
+    latency        publish→stored p99 < 200 ms (stamped by the station at put, read once the ingest's
+                   writer thread has written the message into its shard) and end→Ack p99 < 200 ms (the
+                   commit: last chunks, fsync, rename, catalog, Ack)
     bounded RSS    the ingest's peak RSS in the last 40 % of the run ≤ 1.15 × its peak before + 16 MB,
                    and no batch its writer thread drained (nor its reply inbox) held more than 32 MiB
+    offered        the stations' publish lateness p99 < 200 ms
 
 The baseline of this benchmark is the real-time offer itself: the stations' publish lateness says whether
-the load was offered at the rate claimed (the stations share the 2 cores with the ingest here).
+the load was offered at the rate claimed (the stations share the machine's cores with the ingest here;
+a late put also starts its publish→stored latency late, so a point whose stations fell behind is not
+sustained, whatever the ingest's latency).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ def point(work: Path, tpl: Path, n: int, episodes: int) -> dict:
     lat_ok = (
         lat.get("p99", math.inf) < LAT_P99_MS and (ack_p99 if ack_p99 is not None else math.inf) < LAT_P99_MS
     )
+    offer_ok = r["lateness_p99_ms"] is not None and r["lateness_p99_ms"] < LAT_P99_MS
     return {
         "n": n,
         "cpu_ingest": r["cpu"]["ingest"],
@@ -72,9 +77,16 @@ def point(work: Path, tpl: Path, n: int, episodes: int) -> dict:
         / max(cat["messages"], 1),
         "us_total": 1e6 * sum(ing["threads_cpu_s"].values()) / max(cat["messages"], 1),
         "commit_ms": _commit_ms(ing),
-        "ok": loss_ok and lat_ok and rss_ok,
+        "ok": loss_ok and lat_ok and rss_ok and offer_ok,
         "why": ", ".join(
-            w for w, bad in (("loss", not loss_ok), ("latency", not lat_ok), ("memory", not rss_ok)) if bad
+            w
+            for w, bad in (
+                ("loss", not loss_ok),
+                ("latency", not lat_ok),
+                ("memory", not rss_ok),
+                ("stations behind real time", not offer_ok),
+            )
+            if bad
         ),
     }
 
@@ -126,7 +138,7 @@ def main() -> None:
     tested = ", ".join(str(p["n"]) for p in points)
     report.add(
         Row(
-            "stations sustained (zero loss, p99 < 200 ms, bounded RSS)",
+            "stations sustained (zero loss, p99 < 200 ms, bounded RSS, offered in real time)",
             knee,
             f"stations (tested {tested})",
             target="≥ 32",
@@ -229,8 +241,8 @@ def main() -> None:
             f"process, {wri:.1f} % for its writer thread. The writer thread is the ingest's one serial "
             f"stage, so with a free core for it the ingest saturates near {100 / wri:.0f} stations, and "
             f"near {100 / ing:.0f} on one core for the whole process, an extrapolation of the measured "
-            "per-station cost; on this shared 2-core machine the stations, the router and the neighbours "
-            "take the rest."
+            f"per-station cost; on this shared {_cores()}-core machine the stations, the router and the "
+            "neighbours take the rest."
         )
     try:
         from bench.plot import Panel, draw

@@ -271,8 +271,9 @@ def main() -> None:
         f"{min(plain_rates):,.0f}-{max(plain_rates):,.0f} MB/s over these runs (a virtual disk behind the "
         "host's cache; its rate has ranged from under 200 MB/s to nearly 2 GB/s within an hour on this "
         f"machine), while the writer's threads need {w_cpu + i_cpu + c_cpu:.3f} CPU-s per run "
-        f"({(w_cpu + i_cpu + c_cpu) / mcap_s:.1f} of the 2 cores over its {mcap_s:.3f} s; the writing "
-        f"thread alone {w_cpu:.3f} s, a ceiling of {shard_bytes / w_cpu / 1e6:,.0f} MB/s): where the device "
+        f"({(w_cpu + i_cpu + c_cpu) / mcap_s:.1f} of the {os.cpu_count()} cores over its {mcap_s:.3f} s; "
+        f"the writing thread alone {w_cpu:.3f} s, a ceiling of {shard_bytes / w_cpu / 1e6:,.0f} MB/s): where "
+        "the device "
         "is fast the ratio measures the writer's CPU (framing, CRC32, zstd, SHA-256), not the disk."
     )
     if mcap_s > plain_s / 0.80:

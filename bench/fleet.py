@@ -125,6 +125,7 @@ def run_raw(
             "load1": sampler.load1,
         },
         "publish_s": max(s["last_put_ns"] for s in st) / 1e9 - first / 1e9,
+        "sub_cpu_s": res["cpu_s"],  # the subscriber's own CPU (all its threads) while it received
         "nice": res.get("nice", 0),  # what the subscriber ran at (a refused --nice leaves it)
     }
 

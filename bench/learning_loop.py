@@ -118,6 +118,13 @@ class Tap:
         self.session.close()
 
 
+LOOP_WAIT_S = 1500  # how long the run waits for the loop to close; past the target it is a miss
+
+
+class _TooSlow(Exception):
+    """No version trained on the new episode was running within LOOP_WAIT_S of its commit."""
+
+
 def _wait(pred, timeout_s: float, what: str, procs: list[Child]) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -243,12 +250,15 @@ def main() -> None:
                             return v
                     return None
 
-                _wait(
-                    lambda: trained_on_it() is not None,
-                    1500,
-                    "version trained on the new episode running",
-                    children,
-                )
+                try:
+                    _wait(
+                        lambda: trained_on_it() is not None,
+                        LOOP_WAIT_S,
+                        "version trained on the new episode running",
+                        children,
+                    )
+                except TimeoutError as e:
+                    raise _TooSlow(str(e)) from e
                 v2 = trained_on_it()
                 with tap.lock:
                     t_running, t_announced = tap.running[v2], tap.announced.get(v2)
@@ -256,6 +266,18 @@ def main() -> None:
                 tap.close()
                 for c in reversed(children):
                     c.stop()
+    except _TooSlow as e:  # a measured miss: the loop took longer than the whole wait
+        report.add(
+            Row(
+                "commit → robot running a version trained on it",
+                None,
+                f"over {LOOP_WAIT_S} s: {e}"[:600] + _last_error(logs),
+                target="≤ 600 s",
+                met=False,
+            )
+        )
+        finish(report, args)
+        return
     except (RuntimeError, TimeoutError, OSError) as e:
         report.add(
             Row(

@@ -167,7 +167,8 @@ def main() -> None:
     ceiling = 1e6 / per_msg_us if per_msg_us else 0.0
     io_us = 1e6 * sum(v for k, v in threads.items() if k.startswith("shard I/O")) / max(msgs, 1)
     rx_us = 1e6 * sum(v for k, v in threads.items() if k.startswith("rx-")) / max(msgs, 1)
-    raw_us = 1e6 * raws[0]["cpu"]["sub"] / 100 * raws[0]["seconds"] / max(raws[0]["messages"], 1)
+    raw_mid = raws[len(raws) // 2]
+    raw_us = 1e6 * raw_mid["sub_cpu_s"] / max(raw_mid["messages"], 1)  # its own process CPU, all threads
     report.note(
         f"The ingest used {1e6 * total_cpu / max(msgs, 1):.1f} µs of CPU per message over all its threads: "
         f"the writer thread {per_msg_us:.1f} µs (draining the FIFO channel, validating the header, dedupe, "
@@ -196,17 +197,15 @@ def main() -> None:
     )
     # CPU-normalised: what each receiving side spends per message, independent of how much CPU the shared
     # machine happened to give it during its run.
-    raw_mid = raws[len(raws) // 2]
-    raw_cpu_us = 1e6 * raw_mid["cpu"]["sub"] / 100 * raw_mid["seconds"] / max(raw_mid["messages"], 1)
     ing_cpu_us = 1e6 * total_cpu / max(msgs, 1)
     report.add(
         Row(
-            "receiving-side CPU per message (ingest, all threads)",
+            "receiving-side CPU per message (ingest, all threads; ratio: ingest's over the subscriber's)",
             ing_cpu_us,
             "µs",
-            raw_cpu_us,
+            raw_us,
             "raw subscriber",
-            raw_cpu_us / ing_cpu_us if ing_cpu_us else None,
+            ing_cpu_us / raw_us if raw_us else None,
         )
     )
     report.add(
