@@ -2,7 +2,7 @@
 
 Physics (no rendering), the robot variant's model at 500 Hz, alternated on the same model and data, in
 steps per CPU-second of the measuring thread (each ratio the median of the runs' back-to-back pairs):
-    baseline   for _ in range(n): mujoco.mj_step(model, data)
+    baseline   mujoco.mj_step(model, data, nstep=n): the steps in C, no Python per step
     SimWorld   services.sim.world.SimWorld.step() per physics step
     TwinRobot  services.robot.twin.TwinRobot's physics path (TwinRobot._advance: both arms' servo
                references, the steps, the F/T row with sensor noise after each step into the wrench
@@ -11,9 +11,9 @@ Control periods, both sides from the same episode start and bit-identical physic
     TwinRobot  each 0.1 s period both arms' servos take a new joint target (CartesianServo.command_joints,
                what TwinRobot._send does after the safety layer's IK), then TwinRobot._advance(period): the
                servoL segment's references at every step, the steps, the F/T rows
-    baseline   a bare mj_step loop writing the same per-step controls (recorded from the twin) into
-               data.ctrl before each step, on its own copy of the episode's start, alternating with the
-               twin in slices of 10 periods
+    baseline   mujoco.rollout stepping the same per-step controls (recorded from the twin) in C, on its
+               own copy of the episode's start, alternating with the twin in slices of 10 periods: the
+               least any loop that writes a control per step can cost
     and the same with a 100 Hz on_tick callback (the evaluation's detectors' rate; context, no target)
 Real-time factor = simulated time / wall time of the twin at the 10 Hz control rate:
     physics + stereo 256² rendering (TwinRobot observe + hold each period)
@@ -70,8 +70,7 @@ def main() -> None:
     step = mujoco.mj_step
 
     def bare(k: int) -> None:
-        for _ in range(k):
-            step(m, d)
+        step(m, d, nstep=k)
 
     def project(k: int) -> None:
         for _ in range(k):
@@ -97,7 +96,7 @@ def main() -> None:
         proj_r.append(_rate(project, secs))
         if twin is not None:
             tm, td = twin.world.model, twin.world.data
-            twin_bare_r.append(_rate(lambda k, tm=tm, td=td: [step(tm, td) for _ in range(k)], secs))
+            twin_bare_r.append(_rate(lambda k, tm=tm, td=td: step(tm, td, nstep=k), secs))
             twin_r.append(_rate(twin_physics, secs))
     med = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
     periods_r, periods_bare_r, ticks_r, ticks_bare_r = [], [], [], []
@@ -128,7 +127,7 @@ def main() -> None:
                 periods_r,
                 periods_bare_r,
                 "steps/CPU-s",
-                "bare mj_step writing the same controls",
+                "bare rollout of the same controls",
                 0.90,
             )
         )
@@ -138,7 +137,7 @@ def main() -> None:
                 med(ticks_r),
                 "steps/CPU-s",
                 med(ticks_bare_r),
-                "bare mj_step writing the same controls",
+                "bare rollout of the same controls",
                 statistics.median(t / b for t, b in zip(ticks_r, ticks_bare_r, strict=True)),
             )
         )
@@ -165,7 +164,7 @@ def main() -> None:
         report.tables.append(
             Table(
                 "Control periods (steps/s; the baseline replays the twin's controls on the same episode)",
-                ["run", "bare mj_step", "TwinRobot periods", "bare mj_step", "TwinRobot periods + on_tick"],
+                ["run", "bare rollout", "TwinRobot periods", "bare rollout", "TwinRobot periods + on_tick"],
                 [[i + 1, periods_bare_r[i], periods_r[i], ticks_bare_r[i], ticks_r[i]] for i in range(reps)],
             )
         )
@@ -234,12 +233,13 @@ def main() -> None:
 
 
 def _control_periods(twin, periods: int, *, ticks: bool, slice_periods: int = 10) -> tuple[float, float]:
-    """(TwinRobot, bare mj_step) steps per CPU-second over `periods` control periods from episode 0's
-    start, each period both servos retargeted by ±0.02 rad. The bare side replays the twin's controls on
-    its own copy of the episode's start (the same physics, bit for bit), the two alternating in slices of
-    `slice_periods` periods."""
+    """(TwinRobot, bare rollout) steps per CPU-second over `periods` control periods from episode 0's
+    start, each period both servos retargeted by ±0.02 rad. The bare side replays the twin's controls
+    through mujoco.rollout (the steps in C) on its own copy of the episode's start (the same physics, bit
+    for bit), the two alternating in slices of `slice_periods` periods."""
     import mujoco
     import numpy as np
+    from mujoco import rollout
 
     w = twin.world
     m, d = w.model, w.data
@@ -255,19 +255,24 @@ def _control_periods(twin, periods: int, *, ticks: bool, slice_periods: int = 10
         for arm, servo in twin._servos.items():
             servo.command_joints(q0[arm] + (0.02 if i % 2 else -0.02))
 
-    q0 = start()  # the controls the twin applies, period by period
-    rows = np.empty((periods * per, m.nu))
+    q0 = start()  # the controls the twin applies, period by period, as user-input vectors (ctrl leads)
+    user = int(mujoco.mjtState.mjSTATE_USER)
+    inputs = np.empty(mujoco.mj_stateSize(m, user))
+    mujoco.mj_getState(m, d, inputs, user)
+    rows = np.empty((periods * per, len(inputs)))
+    rows[:] = inputs
     for i in range(periods):
         retarget(q0, i)
         block = rows[i * per : (i + 1) * per]
-        block[:] = d.ctrl
+        block[:, : m.nu] = d.ctrl
         block[:, acts] = twin._servo_ctrl(per)
         twin._advance(twin.period_s)
 
     q0 = start()
     bare = mujoco.MjData(m)
     mujoco.mj_copyData(bare, m, d)
-    ctrl, step = bare.ctrl, mujoco.mj_step
+    runner, full = rollout.Rollout(nthread=0), int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    state0, warm = np.empty((1, mujoco.mj_stateSize(m, full))), np.empty((1, m.nv))
     twin_s = bare_s = 0.0
     for first in range(0, periods, slice_periods):
         last = min(periods, first + slice_periods)
@@ -276,9 +281,12 @@ def _control_periods(twin, periods: int, *, ticks: bool, slice_periods: int = 10
             retarget(q0, i)
             twin._advance(twin.period_s)
         t1 = time.thread_time()
-        for row in rows[first * per : last * per]:
-            ctrl[:] = row
-            step(m, bare)
+        mujoco.mj_getState(m, bare, state0[0], full)
+        warm[0] = bare.qacc_warmstart
+        runner.rollout(
+            [m], [bare], state0, rows[first * per : last * per], control_spec=user, skip_checks=True,
+            nstep=(last - first) * per, initial_warmstart=warm,
+        )  # fmt: skip
         t2 = time.thread_time()
         twin_s, bare_s = twin_s + t1 - t0, bare_s + t2 - t1
     twin.on_tick = []
