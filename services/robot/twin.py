@@ -11,11 +11,11 @@ Gaussian noise as the sim rig's sensors.
 `observe` renders the two 256×256 global views the head camera would give (the paper's crops).
 
 Physics runs in blocks (a period's 50 steps): the servo controls of every step of the block are computed at
-once (the servos' straight joint segments are known for the period) and its F/T noise drawn at once; the
-steps run in C through SimWorld.step_sensed, which returns the sensor readings after each step, in one
-piece, or in pieces ending at each `tick_s` while `on_tick` has callbacks (a callback that commands a servo
-is followed from the next step). Bit for bit what stepping one at a time with CartesianServo.apply and a
-sensor read after each step gives (tests/robot/test_twin_physics.py).
+once (the servos' straight joint segments are known for the period) and its F/T noise taken from rows drawn
+ahead; the steps run in C through SimWorld.step_sensed, which returns the sensor readings after each step,
+in one piece, or in pieces ending at each `tick_s` while `on_tick` has callbacks (a callback that commands a
+servo is followed from the next step). Bit for bit what stepping one at a time with CartesianServo.apply and
+a sensor read after each step gives (tests/robot/test_twin_physics.py).
 
 An episode starts from a seed exactly as a demonstration with that seed did (services.sim.rig): the bottle
 pose and cap torque of `episode_setup(seed)` and the demonstrator's home tip poses for that seed. The sim
@@ -42,6 +42,7 @@ FT_TORQUE_NOISE_NM = 0.0015
 # per wrench channel (trainer.batch.WRENCH_CHANNELS: per arm force xyz then torque xyz)
 FT_NOISE_SD = np.tile(np.repeat([FT_FORCE_NOISE_N, FT_TORQUE_NOISE_NM], 3), len(ARMS))
 BLOCK_STEPS = 500  # at most this many steps get their controls and noise at once (one step_sensed call)
+NOISE_AHEAD_ROWS = 1000  # F/T noise rows drawn at once (20 control periods)
 SETTLE_S = 0.1  # the world settles (bottle on the table) before an episode's first observation
 
 
@@ -78,7 +79,7 @@ class TwinRobot(Robot):
         self._servos: dict = {}
         self._grip_m = dict.fromkeys(ARMS, GRIPPER_OPEN_MAX_M)
         self._wrench = WrenchRing(wrench_window)
-        self._noise = np.random.default_rng(0)
+        self._reseed_noise([0])
         self._ft_adr = np.zeros(0, int)  # sensordata addresses of the 12 wrench channels
         self._ft_all = False  # they are all of sensordata, in order
         self._servo_actuators = np.zeros(0, int)  # the servos' joint actuators, in self._servos order
@@ -142,7 +143,7 @@ class TwinRobot(Robot):
         self._servos = {arm: CartesianServo(w, arm, period_s=self.period_s) for arm in ARMS}
         self._servo_actuators = np.concatenate([w.arms[arm].actuators for arm in self._servos])
         self._grip_m = dict.fromkeys(ARMS, GRIPPER_OPEN_MAX_M)
-        self._noise = np.random.default_rng([self.seed, 2, *extra])
+        self._reseed_noise([self.seed, 2, *extra])
         self._wrench.fill(self._read_wrench(), w.time_ns)
         self._advance(SETTLE_S)
         self.setup = setup
@@ -215,12 +216,23 @@ class TwinRobot(Robot):
                         servos = self._servo_key()
 
     def _ft_noise(self, n: int) -> np.ndarray:
-        """(n, 12) F/T noise: the values, in the stream's order, of normal(0.0, sd) drawn channel by channel
-        (Generator.normal is loc + scale · standard_normal; the array-scale form of it is slower)."""
-        z = self._noise.standard_normal((n, len(FT_NOISE_SD)))
-        z *= FT_NOISE_SD
-        z += 0.0
-        return z
+        """(n, 12) F/T noise, the next n rows of normal(0.0, sd) drawn channel by channel (Generator.normal
+        is loc + scale · standard_normal; the array-scale form of it is slower). Drawn NOISE_AHEAD_ROWS rows
+        at a time: standard_normal fills its output from the generator's stream in order, so the rows are
+        the values drawing n rows each time would give. Read-only (a view of the rows drawn ahead)."""
+        at, ahead = self._noise_at, self._noise_ahead
+        if at + n > len(ahead):
+            z = self._noise.standard_normal((max(n, NOISE_AHEAD_ROWS) - (len(ahead) - at), len(FT_NOISE_SD)))
+            z *= FT_NOISE_SD
+            z += 0.0
+            ahead = self._noise_ahead = np.concatenate([ahead[at:], z])
+            at = 0
+        self._noise_at = at + n
+        return ahead[at : at + n]
+
+    def _reseed_noise(self, seed: list[int]) -> None:
+        self._noise = np.random.default_rng(seed)
+        self._noise_ahead, self._noise_at = np.empty((0, len(FT_NOISE_SD))), 0
 
     def _physics(self, ctrl: np.ndarray | None, noise: np.ndarray) -> None:
         """len(noise) physics steps with these servo controls; the noisy F/T row after each into the ring."""

@@ -32,9 +32,16 @@ class JointSegment:
         self.t_from, self.duration_s = t_s, 1.0
 
     def retarget(self, q_to_rad: np.ndarray, t_s: float, duration_s: float) -> None:
-        self.q_from = self.at(t_s)[0]
+        self.q_from = self.position_at(t_s)
         self.q_to = np.asarray(q_to_rad, dtype=float).copy()
         self.t_from, self.duration_s = t_s, duration_s
+
+    def position_at(self, t_s: float) -> np.ndarray:
+        """q_ref at time t_s (a new array): at(t_s)[0] without the velocity."""
+        s = (t_s - self.t_from) / self.duration_s
+        if s >= 1.0:
+            return self.q_to.copy()
+        return self.q_from + max(s, 0.0) * (self.q_to - self.q_from)
 
     def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(q_ref, qdot_ref) at time t_s; holds q_to after the segment ends."""
