@@ -16,6 +16,7 @@ import logging
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
+import zenoh
 from google.protobuf.message import DecodeError, Message
 
 from services.common import wire
@@ -39,12 +40,12 @@ class _Route(NamedTuple):
     stream: str
     enum: int  # the header's stream value
     channel: int  # the shard channel
-    encoding: str  # the only encoding the stream accepts
+    encoding: zenoh.Encoding | None  # the only one the stream accepts (equal objects format equal strings)
     decode: Callable[[bytes], Message] | None  # as decode_for_ingest does: the header, or all of it
     whole: bool  # the shard writer needs the decoded message (stereo frames: their JPEGs)
 
 
-_SLOW = _Route("", "", -1, -1, "", None, False)  # a key the hot path leaves to _on_live (events, bad keys)
+_SLOW = _Route("", "", -1, -1, None, None, False)  # a key the hot path leaves to _on_live (events, bad keys)
 _HOT_STREAMS = (*HEADER_ONLY_STREAMS, "stereo")
 
 
@@ -62,8 +63,10 @@ class BatchPath:
     _on_live: Callable[[str, str, bytes], None]  # the reference path, one sample
     _write_failed: Callable[[_Open, OSError], None]
 
-    def handle_samples(self, samples: Sequence[tuple[str, str, bytes]]) -> None:
-        """Live samples, (key, encoding, payload) each, in arrival order: the writer thread's hot path.
+    def handle_samples(self, samples: Sequence[tuple[str, zenoh.Encoding | str, bytes]]) -> None:
+        """Live samples, (key, encoding, payload) each, in arrival order: the writer thread's hot path. The
+        encoding is the sample's zenoh.Encoding as received (formatting it as a string costs more than the
+        rest of taking the sample; a string is taken too) and becomes a string only for `_on_live`.
 
         A sample is stored here when it passes every rule `_on_live` would apply, checked the cheap way:
         a data or stereo key already accepted (`_routes`), the stream's exact encoding, the size limit, a
@@ -136,7 +139,7 @@ class BatchPath:
                             acc[1] += len(payload)
                         continue
             self._flush_batch(done)
-            self._one_live(key, encoding, payload)
+            self._one_live(key, str(encoding), payload)
         self._flush_batch(done)
 
     def _one_live(self, key: str, encoding: str, payload: bytes) -> None:
@@ -171,7 +174,7 @@ class BatchPath:
             schema = wire.schema_name(wire.STREAM_MESSAGES[stream])
             whole = stream not in HEADER_ONLY_STREAMS
             decode = (wire.STREAM_MESSAGES[stream] if whole else Envelope).FromString
-            encoding = f"{PROTOBUF_MIME};{schema}"
+            encoding = zenoh.Encoding(f"{PROTOBUF_MIME};{schema}")
             route = _Route(
                 station, stream, wire.STREAM_ENUM[stream], STREAM_CHANNEL[stream], encoding, decode, whole
             )

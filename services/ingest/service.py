@@ -274,13 +274,13 @@ class IngestService:
         finally:
             ingestor.shutdown()
 
-    def _drain_samples(self) -> tuple[list[tuple[str, str, bytes]], bool]:
+    def _drain_samples(self) -> tuple[list[tuple[str, zenoh.Encoding, bytes]], bool]:
         """What the demo channel holds (up to the batch limits), and whether a limit cut it short."""
         subscriber = self._samples
         if subscriber is None:
             return [], False
         recv = subscriber.try_recv
-        batch: list[tuple[str, str, bytes]] = []
+        batch: list[tuple[str, zenoh.Encoding, bytes]] = []
         nbytes = 0
         while len(batch) < BATCH_MAX_SAMPLES and nbytes < BATCH_MAX_BYTES:
             sample = recv()
@@ -288,7 +288,7 @@ class IngestService:
                 break
             payload = sample.payload.to_bytes()
             nbytes += len(payload)
-            batch.append((str(sample.key_expr), str(sample.encoding), payload))
+            batch.append((str(sample.key_expr), sample.encoding, payload))  # a string only if needed
         else:
             self._note_batch(batch, nbytes)
             return batch, True

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from m2r.v1 import delivery_pb2, header_pb2, joints_pb2, stereo_pb2, wrench_pb2
 from services.common import wire
@@ -62,7 +63,11 @@ def header(station="st-1", stream="joints", seq=0, uid="ab" * 16, wall_ns=None) 
     )  # fmt: skip
 
 
-def test_bad_samples_in_a_batch_are_counted_by_reason_and_the_rest_is_stored(tmp_path: Path) -> None:
+# the service hands the samples' zenoh.Encoding objects over as received; strings are taken too
+@pytest.mark.parametrize("encoding_as", [str, zenoh.Encoding])
+def test_bad_samples_in_a_batch_are_counted_by_reason_and_the_rest_is_stored(
+    tmp_path: Path, encoding_as
+) -> None:
     ingestor, net = make(tmp_path, stations=["st-1", "st-2"])
     episode = build_episode("st-1", SMALL)
     episode.captured = len(episode.order)
@@ -107,7 +112,7 @@ def test_bad_samples_in_a_batch_are_counted_by_reason_and_the_rest_is_stored(tmp
     joints3 = next(i for i, s in enumerate(batch) if s[2] == joints3_payload)
     batch.insert(joints3 + 1, held_back)  # seq 2 live after 3
     end = (key("st-1", "events"), enc("events"), _end_payload(episode))
-    ingestor.handle_samples([*batch, end])
+    ingestor.handle_samples([(k, encoding_as(e), p) for k, e, p in [*batch, end]])
 
     snap = ingestor.counters.snapshot()
     expected = {}
