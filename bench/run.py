@@ -90,15 +90,20 @@ def main() -> None:
         if any(b[2] for b in BENCHMARKS if b[0] in selected):
             template = work / "template.pkl"
             print("recording the template episode (sim rig → the master's recorder) ...", flush=True)
-            r = subprocess.run(
-                [PY, "-m", "bench.template", str(template)],
-                cwd=REPO,
-                capture_output=True,
-                text=True,
-                timeout=600,
-            )
-            print(r.stdout.strip() or r.stderr[-2000:], flush=True)
-            if r.returncode != 0:
+            try:
+                r = subprocess.run(
+                    [PY, "-m", "bench.template", str(template)],
+                    cwd=REPO,
+                    capture_output=True,
+                    text=True,
+                    timeout=600,
+                )
+                print(r.stdout.strip() or r.stderr[-2000:], flush=True)
+                ok = r.returncode == 0
+            except subprocess.TimeoutExpired:  # the benchmarks that need it say so; the others still run
+                print("recording the template timed out after 600 s", flush=True)
+                ok = False
+            if not ok:
                 template = None
         for name, title, needs_template, quick_to, full_to in BENCHMARKS:
             if name not in selected:
