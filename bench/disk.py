@@ -189,16 +189,15 @@ def main() -> None:
     with _inline_io():
         write_mcap(root / "profiled", episodes[:2], chunk, prof, commit_threads=0)
     mcap_s, plain_s = sorted(mcap_t)[reps // 2], sorted(plain_t)[reps // 2]
-    report.add(
-        paired_row(
-            "MCAP shard write rate",
-            [shard_bytes / t / 1e6 for t in mcap_t],
-            [shard_bytes / t / 1e6 for t in plain_t],
-            "MB/s",
-            "plain write + fsync",
-            0.80,
-        )
+    rate_row = paired_row(
+        "MCAP shard write rate",
+        [shard_bytes / t / 1e6 for t in mcap_t],
+        [shard_bytes / t / 1e6 for t in plain_t],
+        "MB/s",
+        "plain write + fsync",
+        0.80,
     )
+    report.add(rate_row)
     one_vs_threads = statistics.median(m / o for m, o in zip(mcap_t, one_t, strict=True))  # rate ratio
     report.add(
         Row(
@@ -272,11 +271,11 @@ def main() -> None:
         "host's cache; its rate has ranged from under 200 MB/s to nearly 2 GB/s within an hour on this "
         f"machine), while the writer's threads need {w_cpu + i_cpu + c_cpu:.3f} CPU-s per run "
         f"({(w_cpu + i_cpu + c_cpu) / mcap_s:.1f} of the {os.cpu_count()} cores over its {mcap_s:.3f} s; "
-        f"the writing thread alone {w_cpu:.3f} s, a ceiling of {shard_bytes / w_cpu / 1e6:,.0f} MB/s): where "
-        "the device "
-        "is fast the ratio measures the writer's CPU (framing, CRC32, zstd, SHA-256), not the disk."
+        f"the writing thread alone {w_cpu:.3f} s, a ceiling of {shard_bytes / w_cpu / 1e6:,.0f} MB/s): "
+        "where the device is fast the ratio measures the writer's CPU (framing, CRC32, zstd, SHA-256), not "
+        "the disk."
     )
-    if mcap_s > plain_s / 0.80:
+    if not rate_row.met:  # the row's own verdict (the median of the pairs' ratios)
         python_share = sum(
             v for k, v in groups.items() if "Python" in k or k.startswith("ingest") or "framing" in k
         )

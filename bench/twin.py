@@ -111,26 +111,24 @@ def main() -> None:
             ticks_bare_r.append(b)
     report.add(paired_row("SimWorld.step physics", proj_r, bare_r, "steps/CPU-s", "bare mj_step", 0.90))
     if twin is not None:
-        report.add(
-            paired_row(
-                "TwinRobot physics path (servo + step + F/T)",
-                twin_r,
-                twin_bare_r,
-                "steps/CPU-s",
-                "bare mj_step",
-                0.90,
-            )
+        physics_row = paired_row(
+            "TwinRobot physics path (servo + step + F/T)",
+            twin_r,
+            twin_bare_r,
+            "steps/CPU-s",
+            "bare mj_step",
+            0.90,
         )
-        report.add(
-            paired_row(
-                "TwinRobot control periods (servoL segment + step + F/T)",
-                periods_r,
-                periods_bare_r,
-                "steps/CPU-s",
-                "bare rollout of the same controls",
-                0.90,
-            )
+        periods_row = paired_row(
+            "TwinRobot control periods (servoL segment + step + F/T)",
+            periods_r,
+            periods_bare_r,
+            "steps/CPU-s",
+            "bare rollout of the same controls",
+            0.90,
         )
+        report.add(physics_row)
+        report.add(periods_row)
         report.add(
             Row(
                 "TwinRobot control periods with a 100 Hz on_tick (evaluation)",
@@ -168,7 +166,7 @@ def main() -> None:
                 [[i + 1, periods_bare_r[i], periods_r[i], ticks_bare_r[i], ticks_r[i]] for i in range(reps)],
             )
         )
-        if med(twin_r) / med(twin_bare_r) < 0.90 or med(periods_r) / med(periods_bare_r) < 0.90:
+        if not (physics_row.met and periods_row.met):  # the rows' own verdicts
             _profile_twin(report, dt)
 
     # Real-time factor
