@@ -266,25 +266,16 @@ def main() -> None:
                 tap.close()
                 for c in reversed(children):
                     c.stop()
-    except _TooSlow as e:  # a measured miss: the loop took longer than the whole wait
+    except (_TooSlow, RuntimeError, TimeoutError, OSError) as e:
+        slow = isinstance(e, _TooSlow)  # a measured miss: the loop took longer than the whole wait
         report.add(
             Row(
                 "commit → robot running a version trained on it",
                 None,
-                f"over {LOOP_WAIT_S} s: {e}"[:600] + _last_error(logs),
+                (f"over {LOOP_WAIT_S} s: {e}" if slow else f"not measurable in this run: {e}")[:600]
+                + _last_error(logs),
                 target="≤ 600 s",
-                met=False,
-            )
-        )
-        finish(report, args)
-        return
-    except (RuntimeError, TimeoutError, OSError) as e:
-        report.add(
-            Row(
-                "commit → robot running a version trained on it",
-                None,
-                f"not measurable in this run: {e}"[:600] + _last_error(logs),
-                target="≤ 600 s",
+                met=False if slow else None,
             )
         )
         finish(report, args)
