@@ -46,6 +46,16 @@ def test_mark_train_auto_review(recorded_home: Path, tmp_path: Path, capsys) -> 
     assert sorted(info["trained_on"]) == sorted([first, second])
     assert (home / "labels" / "classifier" / "classifier.safetensors").is_file()
 
+    meta_path = home / "labels" / "classifier" / "classifier.json"
+    meta = json.loads(meta_path.read_text())
+    view = get_profile("smoke").for_subtask("GraspCap").view_size
+    assert meta["view_size"] == view
+    # foveae of the same size cut from a view of another size: another scale, refused by name
+    meta_path.write_text(json.dumps({**meta, "view_size": 2 * view}))
+    assert m2r_main(["label", "auto", *data]) != 0
+    err = capsys.readouterr().err
+    assert f"of a {2 * view} px view" in err and "m2r label train" in err
+    meta_path.write_text(json.dumps({k: v for k, v in meta.items() if k != "view_size"}))  # older: size only
     results = {r["episode_uid"]: r for r in m2r_json(capsys, "label", "auto", "--json", *data)}
     assert results[first]["skipped"] == "has manual labels" and results[second]["skipped"]
     for uid in rest:

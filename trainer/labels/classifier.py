@@ -140,6 +140,7 @@ def train_classifier(
         "format": FORMAT,
         "network": network_record(net),
         "profile": profile.name,
+        "view_size": profile.for_subtask(LABELLED_SUBTASK).view_size,  # the foveae's scale, with their size
         "rate_hz": rate_hz,
         "trained_on": train_uids,
         "validated_on": val_uids,
@@ -166,6 +167,24 @@ def load_classifier(home: Path) -> tuple[torch.nn.Module, dict]:
     return net.eval(), meta
 
 
+def _check_sizes(home: Path, net: torch.nn.Module, meta: dict, profile: Profile) -> None:
+    """Refuse a classifier whose foveae are not the ones its profile cuts now: another size, or the same
+    size cut from a view of another size (another scale, which the network would take without an error).
+    A classifier from before the view size was recorded is checked by its fovea size alone."""
+    trained = (meta.get("view_size"), net.config.fovea_size)
+    if trained[0] is None:
+        log.warning("the label classifier under %s does not say its view size; its foveae are checked by "
+                    "size alone", classifier_dir(home))  # fmt: skip
+        trained = (profile.view_size, trained[1])
+    now = (profile.view_size, profile.fovea_size)
+    if trained != now:
+        raise DatasetError(
+            f"the label classifier under {classifier_dir(home)} takes {trained[1]} px foveae of a "
+            f"{trained[0]} px view; profile {profile.name!r} cuts {now[1]} px foveae of a {now[0]} px view "
+            "now: run `m2r label train` again"
+        )
+
+
 @dataclass
 class AutoLabelResult:
     episode_uid: str
@@ -184,12 +203,7 @@ def auto_label(home: Path, *, replace_auto: bool = True, batch_size: int = 256) 
     home = Path(home)
     net, meta = load_classifier(home)
     profile = get_profile(meta["profile"])
-    fovea = profile.for_subtask(LABELLED_SUBTASK).fovea_size
-    if net.config.fovea_size != fovea:
-        raise DatasetError(
-            f"the label classifier under {classifier_dir(home)} takes {net.config.fovea_size} px foveae, "
-            f"profile {profile.name!r} cuts {fovea} px ones now: run `m2r label train` again"
-        )
+    _check_sizes(home, net, meta, profile.for_subtask(LABELLED_SUBTASK))
     rate_hz = float(meta["rate_hz"])
     classifier = {k: meta[k] for k in ("profile", "rate_hz", "created_wall_ns", "trained_on")}
     results = []
