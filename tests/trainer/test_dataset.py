@@ -187,9 +187,16 @@ def test_epochs_read_the_decode_cache_not_the_jpegs(
     recorded_home: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     home = copy_home(recorded_home, tmp_path / "home")
+    for r in episodes_of(home):  # caches of the naming before (by profile name) and other view sizes
+        cache_path(home, r.sha256, 48).parent.mkdir(parents=True, exist_ok=True)
+        for name in ("smoke", "cpu", "48px", "cpu.partial"):
+            (home / "cache" / f"{r.sha256}-{name}.safetensors").write_bytes(b"old")
     first = build_corpus(home, SMOKE, ("GraspBottle",))
     for r in episodes_of(home):
         assert cache_path(home, r.sha256, SMOKE.view_size).is_file()
+        assert sorted(p.name for p in (home / "cache").glob(f"{r.sha256}-*")) == sorted(
+            f"{r.sha256}-{n}.safetensors" for n in (f"{SMOKE.view_size}px", "48px", "cpu.partial")
+        )  # the old names removed; another size's file and a name of neither form kept
 
     def no_decoding(*_args, **_kwargs):
         raise AssertionError("decoded a shard although its cache is there")

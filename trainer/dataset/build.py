@@ -30,7 +30,13 @@ import numpy as np
 from tqdm import tqdm
 
 from services.ingest.catalog import Catalog, CatalogError, EpisodeRecord
-from trainer.dataset.episode import NO_TRUTH, DatasetError, EpisodeStreams, load_episode
+from trainer.dataset.episode import (
+    NO_TRUTH,
+    DatasetError,
+    EpisodeStreams,
+    load_episode,
+    remove_old_cache_files,
+)
 from trainer.dataset.steps import StepTable, concat, episode_steps
 from trainer.dataset.torch_data import AugmentedGazeViews, NoisyStates, StepDataset, fit_normalization
 from trainer.labels.store import LABELLED_SUBTASK, read_labels
@@ -178,6 +184,8 @@ def load_streams(
     """The episodes that decode (at `view_size`), and for each one that does not, why: one damaged shard
     is left out (and named) instead of failing every training run that would include it."""
     out, unreadable = {}, {}
+    if use_cache:
+        remove_old_cache_files(home)
     bar = tqdm(records, desc=f"episodes (decode/cache, {view_size}px)", unit="ep", disable=not progress,
                leave=False)  # fmt: skip
     for record in bar:

@@ -10,7 +10,9 @@ file per view size serves every such setting (a profile whose subtasks see diffe
     M2R_HOME/cache/<shard sha256>-<view size>px.safetensors   (safetensors: arrays + a string map, no pickle)
 
 A cache file is written to a temp name and renamed, so a reader sees a whole file or none; it is rebuilt
-when its format, image size or shard digest does not match.
+when its format, image size or shard digest does not match. Files of the naming before
+(`<shard sha256>-<profile name>.safetensors`), which nothing reads any more, are removed when a corpus
+loads (remove_old_cache_files).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -327,3 +330,24 @@ def load_episode(home: Path, record, view_size: int, *, use_cache: bool = True):
         except OSError as e:  # a full disk costs speed, not the run
             log.warning("cannot write the decode cache %s: %s", path, e)
     return ep
+
+
+# A cache file of the naming before caches were keyed by view size: <shard sha256>-<profile name>.safetensors
+_OLD_CACHE_NAME = re.compile(r"[0-9a-f]{64}-(?!\d+px\.)[^.]+\.safetensors")
+
+
+def remove_old_cache_files(home: Path) -> int:
+    """Remove the cache files named by profile (nothing reads them since the caches are keyed by view
+    size; each is a whole decoded episode); how many there were."""
+    removed = 0
+    try:
+        entries = list(os.scandir(Path(home) / CACHE_DIR))
+    except FileNotFoundError:
+        return 0
+    for entry in entries:
+        if _OLD_CACHE_NAME.fullmatch(entry.name) and entry.is_file():
+            Path(entry.path).unlink(missing_ok=True)
+            removed += 1
+    if removed:
+        log.info("removed %d decode cache files of the naming before (by profile)", removed)
+    return removed
