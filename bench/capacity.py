@@ -67,6 +67,7 @@ def point(work: Path, tpl: Path, n: int, episodes: int) -> dict:
         "dups": cat["duplicates"],
         "gaps": cat["gaps_requested"],
         "late_p99": r["lateness_p99_ms"],
+        # while the stations record (the stream rates; the 0.5 s between a station's episodes left out)
         "msgs_per_s": r["messages"] / max(episodes * Template.load(tpl).duration_s, 1e-9),
         "mb_per_s": r["bytes"] / 1e6 / max(episodes * Template.load(tpl).duration_s, 1e-9),
         "writer_cpu": ing["threads_cpu_s"].get("writer thread (Python)", 0.0) / max(ing["wall_s"], 1e-9),
@@ -149,8 +150,8 @@ def main() -> None:
         report.note(f"N={best} was sustained but a smaller N was not: the knee is taken as {knee}.")
     cols = [
         "stations",
-        "offered msg/s",
-        "offered MB/s",
+        "offered msg/s while recording",
+        "offered MB/s while recording",
         "ingest CPU %",
         "writer thread %",
         "router CPU %",
