@@ -347,8 +347,10 @@ class Sampler:
         import psutil
 
         t = psutil.cpu_times()
-        idle = t.idle + getattr(t, "iowait", 0.0)
-        return sum(t) - idle, sum(t)
+        # Linux counts guest time inside user (and guest_nice inside nice), so they are not added again;
+        # steal is the hypervisor running other machines, no process of this one.
+        not_ours = sum(getattr(t, f, 0.0) for f in ("idle", "iowait", "steal", "guest", "guest_nice"))
+        return sum(t) - not_ours, sum(t)
 
     def start(self) -> Sampler:
         self._t0 = time.monotonic()
