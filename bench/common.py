@@ -389,7 +389,11 @@ class Sampler:
 
     def cpu_percent(self, name: str) -> float:
         """CPU over the sampled window, % of one core."""
-        return 100.0 * (self._cpu1[name] - self._cpu0[name]) / max(self._t1 - self._t0, 1e-9)
+        return 100.0 * self.cpu_s(name) / max(self._t1 - self._t0, 1e-9)
+
+    def cpu_s(self, name: str) -> float:
+        """CPU seconds of `name`'s processes over the sampled window."""
+        return self._cpu1[name] - self._cpu0[name]
 
 
 def machine() -> dict:

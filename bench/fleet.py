@@ -124,6 +124,7 @@ def run_raw(
             "others": sampler.others_percent(),
             "load1": sampler.load1,
         },
+        "cpu_s": {k: sampler.cpu_s(k) for k in ("sub", "router", "stations")},  # over the sampled window
         "publish_s": max(s["last_put_ns"] for s in st) / 1e9 - first / 1e9,
         "sub_cpu_s": res["cpu_s"],  # the subscriber's own CPU (all its threads) while it received
         "nice": res.get("nice", 0),  # what the subscriber ran at (a refused --nice leaves it)
@@ -209,6 +210,7 @@ def run_ingest(
             "others": sampler.others_percent(),
             "load1": sampler.load1,
         },
+        "cpu_s": {k: sampler.cpu_s(k) for k in ("ingest", "router", "stations")},  # over the sampled window
         "rss": rss,
         "t0_ns": t0,
         "acked": sum(s["acked"] for s in st),

@@ -176,7 +176,7 @@ def main() -> None:
         f"I/O threads {io_us:.1f} µs (CRC32, zstd, SHA-256 and the writes of the shard, "
         f"each JPEG once, in its eye's Foxglove channel), Zenoh's rx threads {rx_us:.1f} µs; the raw "
         f"subscriber only takes the bytes ({raw_us:.1f} µs). With a whole core the writer thread alone "
-        f"would pass ~{ceiling / 1e3:.0f} k msg/s. " + _writer_wait(delays, writer_cpu, per_msg_us)
+        f"would pass ~{ceiling / 1e3:.0f} k msg/s. " + _writer_wait(delays, writer_cpu, per_msg_us, busy)
     )
     med_at = {at[0]["nice"]: statistics.median(r["bytes_per_s"] for r in at) / 1e6 for at in raws_at.values()}
     report.note(
@@ -218,6 +218,40 @@ def main() -> None:
             None,
         )
     )
+    # The whole pipeline: stations, router and receiver share the cores, so each run's goodput follows
+    # the CPU all three spend per message; baseline / m2r of it predicts the goodput ratio.
+    pipe_raw = [_pipeline_us(r, r["messages"]) for r in raws]
+    pipe_m2r = [_pipeline_us(m, m["catalog"]["messages"]) for m in m2rs]
+    pr, pm = (
+        statistics.median(sum(x.values()) for x in pipe_raw),
+        statistics.median(sum(x.values()) for x in pipe_m2r),
+    )
+    report.add(
+        Row(
+            "pipeline CPU per message (stations + router + receiver; ratio: m2r's over the baseline's)",
+            pm,
+            "µs",
+            pr,
+            "raw zenoh's pipeline",
+            pm / pr if pr else None,
+        )
+    )
+    mid_m, mid_r = (
+        {k: statistics.median(x[k] for x in runs) for k in runs[0]} for runs in (pipe_m2r, pipe_raw)
+    )
+    upstream = mid_m["stations"] + mid_m["router"]
+    report.note(
+        "The pipeline's CPU per message (medians over the pairs, µs): m2r "
+        + ", ".join(f"{k} {v:.2f}" for k, v in mid_m.items())
+        + "; baseline "
+        + ", ".join(f"{k} {v:.2f}" for k, v in mid_r.items())
+        + f". Baseline over m2r, {100 * pr / pm:.1f} %, is what the goodput ratio comes to if the shared "
+        f"cores bound both runs; measured, {100 * med_ratio(m2rs, raws):.1f} %. At the same stations and "
+        f"router, 70 % needs the ingest at ≤ {pr / 0.70 - upstream:.2f} µs a message over all its threads "
+        f"(it used {mid_m['receiver']:.2f}). By this account fewer, larger messages (batching a stream at "
+        "the station) would not move the ratio much, since the baseline would carry the same fewer messages "
+        "(a prediction, not measured here)."
+    )
     top3 = ", ".join(f"{k} {100 * v / work_s:.0f} %" for k, v in list(groups.items())[:3])
     report.note(f"Profiled writer thread, largest components: {top3} (profiling inflates Python-side costs).")
     acks = [x for m in m2rs for x in m["ack_latency_ms"]]
@@ -225,10 +259,31 @@ def main() -> None:
     finish(report, args)
 
 
-def _writer_wait(delays: dict[str, float], writer_cpu: float, per_msg_us: float) -> str:
-    """What the writer thread's wait for a core (schedstat) says bounds it."""
-    wait = delays.get(WRITER, 0.0) / max(writer_cpu, 1e-9)
+def _pipeline_us(run: dict, messages: int) -> dict[str, float]:
+    """CPU per message (µs) of each process group of a run (stations, router, the receiver)."""
+    return {
+        ("receiver" if k in ("sub", "ingest") else k): 1e6 * v / max(messages, 1)
+        for k, v in run["cpu_s"].items()
+    }
+
+
+def med_ratio(m2rs: list[dict], raws: list[dict]) -> float:
+    """The median of the pairs' goodput ratios (bytes/s), as the summary row takes it."""
+    return statistics.median(m["bytes_per_s"] / r["bytes_per_s"] for m, r in zip(m2rs, raws, strict=True))
+
+
+def _writer_wait(delays: dict[str, float], writer_cpu: float, per_msg_us: float, wall_s: float) -> str:
+    """What the writer thread's wait for a core (schedstat) and its idle time say bounds it."""
+    run_delay = delays.get(WRITER, 0.0)
+    wait = run_delay / max(writer_cpu, 1e-9)
+    idle = max(0.0, 1.0 - (writer_cpu + run_delay) / max(wall_s, 1e-9))
     said = f"For every second of CPU it had, the writer thread spent {wait:.2f} s ready to run but waiting "
+    if idle >= 0.2:
+        return said + (
+            f"for a core (schedstat), and it had nothing to take {100 * idle:.0f} % of the run: samples "
+            "reached it more slowly than it took them, so it is not the bound alone; the cores that the "
+            "stations, the router and the ingest's other threads share are (the pipeline's CPU below)."
+        )
     if wait >= 0.5:
         return said + (
             "for a core (schedstat): what it lacks is CPU, which the stations, the router and the neighbours "
