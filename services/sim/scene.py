@@ -46,9 +46,7 @@ class SceneConfig:
 def _options(root: ET.Element, config: SceneConfig) -> None:
     sub(root, "compiler", angle="radian", autolimits="true", inertiafromgeom="false")
     # Elliptic cones and a high impedance ratio make dry friction hold without creep: slip is then a
-    # matter of grip force against torque, as on a real cap. The noslip pass removes what the soft
-    # contacts still let drift inside the friction cone: without it the fingers crept round the cap while
-    # turning it at 10 Hz (one policy, the same 50 trials: the whole task 58 % without it, 84 % with it).
+    # matter of grip force against torque, as on a real cap.
     sub(
         root,
         "option",
@@ -58,7 +56,7 @@ def _options(root: ET.Element, config: SceneConfig) -> None:
         impratio=50,
         iterations=60,
         ls_iterations=20,
-        noslip_iterations=10,
+        noslip_iterations=0,
     )
     visual = sub(root, "visual")
     # No shadows, no multisampling, coarse tessellation: CPU rendering at ≥ 20 stereo frames/s.
