@@ -184,8 +184,6 @@ def load_streams(
     """The episodes that decode (at `view_size`), and for each one that does not, why: one damaged shard
     is left out (and named) instead of failing every training run that would include it."""
     out, unreadable = {}, {}
-    if use_cache:
-        remove_old_cache_files(home)
     bar = tqdm(records, desc=f"episodes (decode/cache, {view_size}px)", unit="ep", disable=not progress,
                leave=False)  # fmt: skip
     for record in bar:
@@ -226,6 +224,8 @@ def build_corpus(
     scoped = {s: profile.for_subtask(s) for s in subtasks}  # each subtask at its own image sizes
     by_size: dict[int, dict[str, EpisodeStreams]] = {}
     unreadable: dict[str, str] = {}
+    if use_cache:
+        remove_old_cache_files(home)  # once per corpus, not once per view size
     for size in sorted({p.view_size for p in scoped.values()}):
         by_size[size], bad = load_streams(home, records, size, use_cache=use_cache, progress=progress)
         unreadable.update(bad)
