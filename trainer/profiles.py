@@ -26,13 +26,13 @@ trainer.networks.action_mixture; ours): a regression averaged "turn on" and "let
 profile may also have a subtask's nets predict the gripper's opening to command instead of its Δ
 (`gripper_targets`), or the offset to the subtask's last pose, or to the pose `goal_horizon_s` ahead,
 instead of the pose's Δ (`pose_targets`, followed at most `goal_step_m` a step); both trainer.action_target,
-ours, measured in the README: the cpu profile's Rotate nets predict the opening (the fingers slipped on
-the cap with the Δ), no profile uses pose targets. The cpu and smoke
+ours, measured in docs/evaluation.md: the cpu profile's Rotate nets predict the opening (the fingers
+slipped on the cap with the Δ), no profile uses pose targets. The cpu and smoke
 profiles also train the gaze MDN with a squared-error term on its mean beside the NLL
 (`gaze_mean_weight`, GazeMDNConfig.mean_weight: with the NLL alone its y stayed at the data's mean).
 A profile may train a subtask's networks K times from K seeds and have the robot act on the mean of the
-K chains' actions (`ensemble`, trainer.pipeline and trainer.policy; ours; none does: measured in the
-README).
+K chains' actions (`ensemble`, trainer.pipeline and trainer.policy; ours; none does: measured in
+docs/evaluation.md).
 A profile may give a subtask its own view and fovea sizes (`subtask_views`; ours): its foveae are cut from
 a sharper view than the others' while its global view stays global_size; the version records them per
 subtask and the robot decodes that subtask's views at its size (trainer.policy).
@@ -260,15 +260,15 @@ PROFILES: dict[str, Profile] = {
         # the gaze MDNs' mean term (GazeMDNConfig.mean_weight), 120 demonstrations: master validation error
         # (median, px at 256²) GraspBottle 9.8 → 5.1, GraspCap 15.9 → 6.2 (with its painted views); GraspCap
         # in the twin from the demonstration's hand-over, 12 trials: 3 → 7 with the MDN trained alone
-        # (100: 6, 10⁴: 7), 4 with the whole-policy run v0036 (README: the spread between runs)
+        # (100: 6, 10⁴: 7), 4 with the whole-policy run v0036 (docs/evaluation.md: the spread between runs)
         gaze_mean_weight=1000.0,
         action_channels=(16, 32, 32, 64),  # 32 → 2×2×64
         classifier_channels=(8, 16, 32),
         local_channels=16,
         mlp_hidden=200,
         wrench_window=16,
-        # Rotate from the demonstration's hand-over (`m2r eval --from Rotate`, README): 5/18 with the raw
-        # window alone, 9/18 with a 1.6 s history, 14/18 with the history and the gripper command
+        # Rotate from the demonstration's hand-over (`m2r eval --from Rotate`, docs/evaluation.md): 5/18
+        # with the raw window alone, 9/18 with a 1.6 s history, 14/18 with the history and the gripper command
         wrench_history=16,
         force_gripper=True,
         # Rotate, 50 trials from the hand-over, 120 demonstrations: 18/50 with the regression, 40/50 with
@@ -289,7 +289,7 @@ PROFILES: dict[str, Profile] = {
         arm_mask=ArmMask(subtasks=("GraspCap", "Rotate")),
         # GraspCap's foveae: 64² of a 128² view (2.3 mm a pixel at the cap, not 4.6), GraspBottle and Rotate
         # keep 32² of 64². The whole task, 50 trials from the validation starts (split of seed 0, 3 GraspCap
-        # candidates, README): 98 / 94 / 90 % against 98 / 78 / 72 % with 32² GraspCap foveae (10
+        # candidates, docs/evaluation.md): 98 / 94 / 90 % against 98 / 78 / 72 % with 32² GraspCap foveae (10
         # candidates); every subtask at 64² of 128²: 54 / 48 / 44 % (GraspBottle tilted the bottle)
         subtask_views=(("GraspCap", 128, 64),),
         transformer_d_model=32,

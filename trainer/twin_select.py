@@ -2,7 +2,7 @@
 does best in closed loop (ours, not the paper's; `m2r train --candidates K`).
 
 Why: runs of one recipe on one recording spread more than recipes differ, and open loop cannot tell
-them apart (README, The robot, "Which run, not which recipe"): GraspCap alone from the demonstration's
+them apart (docs/evaluation.md, "Which run, not which recipe"): GraspCap alone from the demonstration's
 hand-over, the wide-open recording, 50 trials, gave 4/50 and 26/50 on one split at training seeds 0
 and 1, and 11/50 and 50/50 on another, while their validation losses were alike. What separates them
 happens in the closed loop, where each step starts from the last one's error, so the twin is the place

@@ -23,7 +23,7 @@ it is (services.robot.runtime). The demonstrator stops before it closes its hand
 while still moving (it learnt approach and closing as one motion) would push the bottle over with the
 fingers on it. GraspBottle alone (`m2r eval --until GraspBottle`, 50 trials from the bottle region,
 three versions trained on the same demonstrations split three ways): 82, 52 and 68 % without it, 90,
-82 and 92 % with it (bottles tilted: 8, 14 and 8 of 50 against 4, 7 and 0; README).
+82 and 92 % with it (bottles tilted: 8, 14 and 8 of 50 against 4, 7 and 0; docs/evaluation.md).
 
 While it reaches for the cap, small closings are not sent (`close_deadband`): in the listed subtasks a
 gripper Δ that closes by less than `close_deadband_m` in a step is sent as none while the fingers are
@@ -32,9 +32,9 @@ goes through, so the squeeze can deepen to a grasp). The demonstrator keeps its 
 the grasp and closes them there by 6-9 mm a step, so the gripper's Δ is 0 on most steps and large on a
 few; a regression of it predicts a small closing on the steps before, which the robot added up until
 the fingers met the cap's top (10-16 mm above the grasp on the versions measured). The whole task, 50
-trials, one version (README, "Small closings held back"): 64 % without, 72 % with 1 mm (no grasp on
-the rim left), 68 % with 2 mm, 38 % with 4 mm (the fingers then closed below the cap's middle); 50, 60
-and 56 % from the region starts (where 1 mm was chosen).
+trials, one version (docs/evaluation.md, "Small closings held back"): 64 % without, 72 % with 1 mm
+(no grasp on the rim left), 68 % with 2 mm, 38 % with 4 mm (the fingers then closed below the cap's
+middle); 50, 60 and 56 % from the region starts (where 1 mm was chosen).
 
 The rule is a pure function of consecutive observations (SubtaskTracker.update), tested on its own.
 """

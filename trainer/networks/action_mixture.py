@@ -7,7 +7,7 @@ net acts on the most-weighted component's mean. Why: where demonstrations make t
 the same observation (at a stroke's end, turn on or let go to regrasp) a squared-error fit learns their
 average, which is neither; a mixture keeps them apart and the robot takes one. Where most steps hold
 still and the move that matters is rare (GraspCap's descent), the most-weighted component is "hold" and
-the robot stalls (README, Training): which subtasks use it is the profile's choice.
+the robot stalls (docs/evaluation.md, Training): which subtasks use it is the profile's choice.
 
     output_dim(cfg) → the head's width;  act(raw, cfg) → (B, D);  loss(raw, target, cfg) → (loss, parts)
 
