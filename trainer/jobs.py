@@ -38,6 +38,7 @@ from trainer.policy import image_sizes
 from trainer.policy_spec import SUBTASKS, SubtaskSpec, subtask_spec
 from trainer.profiles import Profile, get_profile
 from trainer.registry import aliases, signing, store
+from trainer.settings import SELECT_FROM
 from trainer.twin_select import SCRATCH_POLICY, TwinScorer, candidate_profile, select_candidates
 
 log = logging.getLogger("m2r.trainer.jobs")
@@ -63,12 +64,14 @@ class TrainRequest:
     keep_checkpoints: bool = False
     progress: bool = True
     # trainer.twin_select: train the networks of `candidates_for` this many times (seeds seed + 1000·m) and
-    # keep the set that succeeds most often in the twin from the hand-over of `select_trials` training
-    # episodes
+    # keep the set that succeeds most often in the twin from `select_trials` training episodes
     candidates: int = 1
     select_trials: int = 20
     candidates_for: tuple[str, ...] = ()  # the subtasks trained as candidates (empty: all of `subtasks`)
     keep_best: int = 1  # the best this many candidates together, kept when they beat the best one alone
+    # "start": a candidate runs from the episode's start behind the sets kept for the subtasks before it;
+    # "handover": from the demonstration's hand-over to its subtask (trainer.settings.SELECT_FROM)
+    select_from: str = "start"
 
 
 @dataclass
@@ -148,9 +151,9 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
 def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str:
     """A digest of everything that decides the trained weights: request, data, labels, parent."""
     h = hashlib.sha256()
-    # the choice among trained candidates (select_trials, keep_best) does not change them: a run kept with
-    # --keep-checkpoints can be chosen from again without training
-    unused = ("home", "progress", "keep_checkpoints", "select_trials", "keep_best")
+    # the choice among trained candidates (select_trials, keep_best, select_from) does not change them: a
+    # run kept with --keep-checkpoints can be chosen from again without training
+    unused = ("home", "progress", "keep_checkpoints", "select_trials", "keep_best", "select_from")
     fields = {k: v for k, v in asdict(request).items() if k not in unused}
     fields["episodes"] = sorted(corpus.episodes)
     fields["shards"] = sorted(r.sha256 for r in corpus.episodes.values())
@@ -182,6 +185,8 @@ def run_training(request: TrainRequest) -> TrainOutcome:
         raise ConfigError(
             f"--keep-best must be between 1 and --candidates ({request.candidates}), got {request.keep_best}"
         )
+    if request.select_from not in SELECT_FROM:
+        raise ConfigError(f"select_from {request.select_from!r}: one of {', '.join(SELECT_FROM)}")
     if request.candidates > 1 and request.init_from:
         raise ConfigError("candidates train from scratch; fine-tuning (init_from) trains one set")
     parent = None
@@ -228,7 +233,15 @@ def run_training(request: TrainRequest) -> TrainOutcome:
             seed=request.seed,
             progress=request.progress,
         )
-        trained = select_candidates(trained, profile, request.candidates, scorer, chosen, request.keep_best)
+        trained = select_candidates(
+            trained,
+            profile,
+            request.candidates,
+            scorer,
+            chosen,
+            request.keep_best,
+            chain=request.select_from == "start",
+        )
     baselines = baseline_metrics(trained.specs, corpus.subtask_data(), trained.networks)
     metrics = {**trained.metrics, **baselines}
     trained.metrics = metrics

@@ -214,6 +214,7 @@ class TrainerService:
             select_trials=s.select_trials,
             candidates_for=tuple(s.candidates_for),
             keep_best=1 if finetune else s.keep_best,
+            select_from=s.select_from,
         )
         how = f"fine-tuning {latest}" if finetune else "from scratch"
         if request.candidates > 1:

@@ -10,6 +10,9 @@ from services.common.errors import ConfigError
 from services.common.keys import KeySpaceError, check_name
 from services.common.task import SUBTASKS as ALL_SUBTASKS
 
+# Where a candidate runs from when candidates are chosen in the twin (trainer.twin_select)
+SELECT_FROM = ("start", "handover")
+
 
 @dataclass
 class TrainerSettings:
@@ -44,11 +47,14 @@ class TrainerSettings:
     serve: bool = True
     # A pass that trains from scratch (the first version, or every one with init = "scratch") trains the
     # networks of `candidates_for` (empty: every subtask) this many times from different seeds and keeps,
-    # per subtask, the set with the most successes in the twin from `select_trials` training episodes'
-    # hand-overs (`m2r train --candidates`, trainer.twin_select). Fine-tuning passes train one set.
+    # per subtask, the set with the most successes in the twin from `select_trials` training episodes
+    # (`m2r train --candidates`, trainer.twin_select). Fine-tuning passes train one set.
     candidates: int = field(default=1, metadata=limits(min=1, max=64))
     candidates_for: list[str] = field(default_factory=list)
     select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))
+    # "start": each candidate runs from the episode's start behind the sets kept for the subtasks before
+    # it; "handover": from the demonstration's hand-over to its subtask (`m2r train --select-from`)
+    select_from: Literal["start", "handover"] = "start"
     # ... and also runs the best `keep_best` together (an ensemble: the robot acts on the mean of their
     # actions), keeping them when they beat the best one alone (`m2r train --keep-best`); the fine-tuning
     # passes after it train the ensemble's first member only.

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from services.common.cli_args import positive_count, thread_count, torch_threads
 from services.common.task import ABLATIONS, SUBTASKS
+from trainer.settings import SELECT_FROM
 
 SUBTASK_CHOICES = ("all", *SUBTASKS)
 
@@ -56,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         metavar="K",
         help="train each subtask's networks K times (seeds seed + 1000·m) and keep the set that succeeds "
-        "most often in the twin from training episodes' hand-overs (default 1: no choice)",
+        "most often in the twin from training episodes (default 1: no choice)",
     )
     parser.add_argument(
         "--candidates-for",
@@ -74,6 +75,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --candidates: twin trials per candidate and subtask (default 20)",
     )
     parser.add_argument(
+        "--select-from",
+        choices=SELECT_FROM,
+        default="start",
+        help="with --candidates: run a candidate from the episode's start behind the sets kept for the "
+        "subtasks before it (start, the default), or from the demonstration's hand-over to its subtask",
+    )
+    parser.add_argument(
         "--keep-best",
         type=positive_count,
         default=1,
@@ -84,8 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--keep-checkpoints",
         action="store_true",
-        help="keep M2R_HOME/runs/<run> afterwards (the same command with another --keep-best or "
-        "--select-trials then chooses again without training)",
+        help="keep M2R_HOME/runs/<run> afterwards (the same command with another --keep-best, "
+        "--select-trials or --select-from then chooses again without training)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -130,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         select_trials=args.select_trials,
         candidates_for=tuple(args.candidates_for),
         keep_best=args.keep_best,
+        select_from=args.select_from,
     )
     env = dist.init()
     try:

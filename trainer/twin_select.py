@@ -10,12 +10,20 @@ to choose.
 
 How: the candidates are trained as an ensemble's members (trainer.pipeline: member m at seed + 1000·m,
 on the same split and normalisation). Each candidate's networks are written as a version into a scratch
-registry under the run's directory, loaded as the robot loads a version, and run from the demonstration's
-hand-over of `trials` *training* episodes (services.robot.evaluate, the robot's default transition rule
-and limits), one subtask at a time, so the validation episodes stay untouched for `m2r eval`. Per
-subtask the candidate with the most successes is kept (the lowest seed on a tie) and written as the
-version's one set of that subtask; the metrics record every candidate's count
-("<subtask>.select/successes_<m>").
+registry under the run's directory, loaded as the robot loads a version, and run in the twin from `trials`
+*training* episodes (services.robot.evaluate, the robot's default transition rule and limits), so the
+validation episodes stay untouched for `m2r eval`. The subtasks are chosen in the task's order, and a
+candidate runs from the episode's start behind the sets already kept for the subtasks before it
+(`chain`, the default), so it is judged from the hand-overs the robot's own earlier networks leave it;
+where those were not trained in this run (`m2r train --subtask GraspCap`), or with `chain` off, it runs
+from the demonstration's hand-over. Per subtask the candidate with the most successes (cumulative, up to
+its subtask) is kept (the lowest seed on a tie) and written as the version's one set of that subtask; the
+metrics record every candidate's count ("<subtask>.select/successes_<m>").
+
+Why the chain: the GraspCap candidate that grasped the cap in 20 of 20 training starts from the
+demonstration's hand-over, and in 44 of 50 validation starts, grasped it in 18 of 47 after the same
+version's own GraspBottle (it closed 5-15 mm above the cap's middle there, 0-3 mm after the
+demonstration's; docs/evaluation.md).
 
 With `keep_best` N > 1 the N candidates with the most successes are also run together, as an ensemble
 (the robot acts on the mean of their chains' actions, trainer.policy), from the same hand-overs; the
@@ -38,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.errors import ConfigError
+from services.common.task import SUBTASKS
 from trainer.pipeline import TrainedPolicy, publish_policy
 from trainer.profiles import Profile
 
@@ -82,6 +91,21 @@ def candidate(
     return TrainedPolicy(profile, [spec], networks, results, metrics)
 
 
+def behind(kept: list[TrainedPolicy], one: TrainedPolicy) -> TrainedPolicy:
+    """`one` (a subtask's candidate) behind the sets `kept` for the subtasks before it, as one policy."""
+    if not kept:
+        return one
+    parts = [*kept, one]
+    ensembles = tuple(e for p in parts for e in p.profile.ensemble)
+    return TrainedPolicy(
+        replace(one.profile, ensemble=ensembles),
+        [spec for p in parts for spec in p.specs],
+        {k: v for p in parts for k, v in p.networks.items()},
+        {k: v for p in parts for k, v in p.results.items()},
+        {k: v for p in parts for k, v in p.metrics.items()},
+    )
+
+
 def select_candidates(
     trained: TrainedPolicy,
     profile: Profile,
@@ -89,26 +113,35 @@ def select_candidates(
     score: Scorer,
     subtasks=None,
     keep_best: int = 1,
+    *,
+    chain: bool = True,
 ) -> TrainedPolicy:
     """One set of networks per subtask: for `subtasks` (None: all) the candidate `score` rates highest
     (the lowest member on a tie), or the ensemble of the `keep_best` best when it rates higher still; for
-    the others their only set. `profile` is the profile without the candidates' ensemble (the version
-    records it with the ensembles kept here)."""
+    the others their only set. With `chain` a candidate is scored behind the sets kept for the subtasks
+    before it (in the order of `trained.specs`, the task's). `profile` is the profile without the
+    candidates' ensemble (the version records it with the ensembles kept here)."""
     if candidates == 1:
         return trained
     if not 1 <= keep_best <= candidates:
         raise ConfigError(f"--keep-best must be between 1 and --candidates ({candidates}), got {keep_best}")
     networks, results, metrics, ensembles = {}, {}, {}, []
+    earlier: list[TrainedPolicy] = []  # the sets kept so far, each its subtask's alone
     for spec in trained.specs:
         s = spec.subtask
         members = [0]  # a subtask not chosen here has one set, member 0
         if subtasks is None or s in subtasks:
-            counts = [int(score(candidate(trained, s, m, profile), s)) for m in range(candidates)]
+            # behind the kept sets only when they and this subtask run on from the task's first subtask
+            held = [p.specs[0].subtask for p in earlier] + [s]
+            before = earlier if chain and tuple(held) == SUBTASKS[: len(held)] else []
+            counts = [
+                int(score(behind(before, candidate(trained, s, m, profile)), s)) for m in range(candidates)
+            ]
             metrics |= {f"{s}.select/successes_{m}": float(c) for m, c in enumerate(counts)}
             ranked = sorted(range(candidates), key=lambda m: (-counts[m], m))
             members = ranked[:1]
             if keep_best > 1:
-                together = int(score(candidate(trained, s, ranked[:keep_best], profile), s))
+                together = int(score(behind(before, candidate(trained, s, ranked[:keep_best], profile)), s))
                 metrics[f"{s}.select/ensemble_successes"] = float(together)
                 if together > counts[ranked[0]]:
                     members = ranked[:keep_best]
@@ -119,6 +152,7 @@ def select_candidates(
             metrics |= {f"{s}.select/member_{j}": float(m) for j, m in enumerate(members)}
             log.info("%s: candidates' successes %s, kept %s", s, counts, members)
         kept = candidate(trained, s, members, profile)
+        earlier.append(kept)
         networks |= kept.networks
         results |= kept.results
         metrics |= kept.metrics
@@ -127,8 +161,9 @@ def select_candidates(
 
 
 class TwinScorer:
-    """Scores a candidate by running its subtask in the twin from the demonstration's hand-over of
-    `trials` training episodes (seeded pick; every episode once before any twice)."""
+    """Scores a candidate by running it in the twin from `trials` training episodes (seeded pick; every
+    episode once before any twice) up to the end of `subtask`: from the demonstration's hand-over to the
+    first subtask the policy holds (the episode's start when it holds every subtask up to `subtask`)."""
 
     def __init__(self, corpus, scratch: Path, *, trials: int, seed: int, progress: bool = True) -> None:
         if trials < 1:
@@ -161,7 +196,8 @@ class TwinScorer:
             provenance=self.corpus.provenance(),
         )
         mv = store.load_version(path, signing.trusted_keys(self.scratch / "keys"))
-        loaded = LoadedPolicy.from_model_version(mv, subtasks=(subtask,))
+        held = tuple(spec.subtask for spec in one.specs)
+        loaded = LoadedPolicy.from_model_version(mv, subtasks=held)
         settings = RobotSettings()
         config = E.EvalConfig(
             bottle=self.bottle,
@@ -170,7 +206,7 @@ class TwinScorer:
             control_hz=settings.control_hz,
             limits=settings.safety.limits(),
             until=subtask,
-            handoff=subtask,
+            handoff=held[0],
         )
         starts = []
         for seed, uid in self.episodes:
@@ -179,4 +215,4 @@ class TwinScorer:
             total=len(starts), desc=f"{subtask} {mv.version} in the twin", disable=not self.progress
         ) as bar:
             evaluation = E.evaluate(loaded, config, starts, progress=lambda _t: bar.update())
-        return sum(t.handed_over and t.success.get(subtask, False) for t in evaluation.trials)
+        return sum(t.handed_over and t.cumulative.get(subtask, False) for t in evaluation.trials)

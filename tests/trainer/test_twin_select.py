@@ -3,6 +3,7 @@ kept, named as a single set's; `m2r train --candidates` runs them in the twin fr
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -20,9 +21,18 @@ from trainer.registry import signing, store
 from trainer.twin_select import candidate_profile, select_candidates
 
 
-def test_each_subtask_keeps_its_best_candidate_the_lowest_on_a_tie() -> None:
+@pytest.fixture(scope="module")
+def two_subtasks():
     subtasks = {s: d for s, d in data(0).items() if s in ("GraspBottle", "GraspCap")}
-    trained = train_policy(subtasks, candidate_profile(SMOKE, subtasks, 3), epochs=1, progress=False)
+    return train_policy(subtasks, candidate_profile(SMOKE, subtasks, 3), epochs=1, progress=False)
+
+
+def _single(trained, subtask: str) -> set[str]:
+    return {n for n in trained.networks if n.startswith(subtask) and n.count(".") == 1}
+
+
+def test_each_subtask_keeps_its_best_candidate_the_lowest_on_a_tie(two_subtasks) -> None:
+    trained = two_subtasks
     scores = {"GraspBottle": [2, 5, 5], "GraspCap": [4, 1, 3]}
     calls: list[tuple[str, str]] = []
 
@@ -36,9 +46,13 @@ def test_each_subtask_keeps_its_best_candidate_the_lowest_on_a_tie() -> None:
         assert all(
             torch.equal(v, source[k]) for k, v in one.networks[f"{subtask}.{local}"].state_dict().items()
         )
-        assert set(one.networks) == {
-            n for n in trained.networks if n.startswith(subtask) and n.count(".") == 1
-        }
+        if subtask == "GraspBottle":
+            assert set(one.networks) == _single(trained, "GraspBottle")
+            assert [s.subtask for s in one.specs] == ["GraspBottle"]
+        else:  # behind the GraspBottle set kept (member 1), so it starts where the robot's own leaves it
+            assert set(one.networks) == _single(trained, "GraspBottle") | _single(trained, "GraspCap")
+            assert one.networks["GraspBottle.global"] is trained.networks["GraspBottle.global.1"]
+            assert [s.subtask for s in one.specs] == ["GraspBottle", "GraspCap"]
         return scores[subtask][member]
 
     chosen = select_candidates(trained, SMOKE, 3, score)
@@ -55,6 +69,25 @@ def test_each_subtask_keeps_its_best_candidate_the_lowest_on_a_tie() -> None:
             == trained.metrics[f"{subtask}.{role}" + ("" if kept == 0 else f".{kept}") + "/best_epoch"]
         )
     assert chosen.profile is SMOKE
+
+
+def test_without_the_chain_or_behind_a_subtask_not_trained_a_candidate_runs_alone(two_subtasks) -> None:
+    held: list[list[str]] = []
+
+    def score(one, subtask: str) -> int:
+        held.append([s.subtask for s in one.specs])
+        return 1
+
+    select_candidates(two_subtasks, SMOKE, 3, score, chain=False)
+    assert held == [["GraspBottle"]] * 3 + [["GraspCap"]] * 3
+    held.clear()  # GraspCap chosen alone still runs behind GraspBottle's one set, which the run trained
+    select_candidates(two_subtasks, SMOKE, 3, score, ("GraspCap",))
+    assert held == [["GraspBottle", "GraspCap"]] * 3
+    rotate = {s: d for s, d in data(1).items() if s in ("GraspBottle", "Rotate")}
+    trained = train_policy(rotate, candidate_profile(SMOKE, ("Rotate",), 2), epochs=1, progress=False)
+    held.clear()  # GraspCap between them is not trained here: Rotate runs from the hand-over
+    select_candidates(trained, SMOKE, 2, score, ("Rotate",))
+    assert held == [["Rotate"]] * 2
 
 
 def test_only_the_named_subtasks_are_chosen_the_others_keep_their_one_set() -> None:
@@ -209,3 +242,51 @@ def test_a_run_is_chosen_from_again_without_training_when_only_the_choice_change
     assert run_key(TrainRequest(**base, select_trials=40, keep_best=3), corpus, None) == key
     assert run_key(TrainRequest(**{**base, "candidates": 4}), corpus, None) != key
     assert run_key(TrainRequest(**base, seed=1), corpus, None) != key
+
+
+def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set(
+    recorded_home: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """GraspCap's candidates run from each training episode's start with GraspBottle's networks in
+    front, and count only where both subtasks succeeded; GraspBottle's from the start alone."""
+    from services.robot import evaluate as E
+
+    runs: list[tuple[tuple[str, ...], str, str]] = []
+    counted: list[tuple[int, int]] = []  # per run: trials, and those whose last subtask counts
+    real = E.evaluate
+
+    def watched(loaded, config, starts, **kw):
+        runs.append((tuple(loaded.policy.subtasks), config.handoff, config.until))
+        ev = real(loaded, config, starts, **kw)
+        counted.append((len(ev.trials), sum(t.cumulative[config.until] for t in ev.trials)))
+        assert all(t.cumulative[config.until] <= t.success["GraspBottle"] for t in ev.trials)
+        return ev
+
+    monkeypatch.setattr(E, "evaluate", watched)
+    home = copy_home(recorded_home, tmp_path / "home")
+    request = TrainRequest(
+        home=home,
+        policy=POLICY,
+        profile="smoke",
+        subtasks=("GraspBottle", "GraspCap"),
+        epochs=1,
+        progress=False,
+        candidates=2,
+        select_trials=2,
+    )
+    outcome = run_training(request)
+    chained = ("GraspBottle", "GraspCap")
+    assert (
+        runs
+        == [(("GraspBottle",), "GraspBottle", "GraspBottle")] * 2 + [(chained, "GraspBottle", "GraspCap")] * 2
+    )
+    m = outcome.metrics
+    assert [m[f"GraspCap.select/successes_{i}"] for i in range(2)] == [c for _, c in counted[2:]]
+    assert all(n == 2 for n, _ in counted)
+    runs.clear()
+    run_training(replace(request, select_from="handover"))  # the same run's checkpoints, chosen again
+    assert (
+        runs
+        == [(("GraspBottle",), "GraspBottle", "GraspBottle")] * 2
+        + [(("GraspCap",), "GraspCap", "GraspCap")] * 2
+    )
