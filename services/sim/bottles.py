@@ -233,7 +233,9 @@ def add_bottle(worldbody: ET.Element, spec: BottleSpec) -> None:
     )
     cap = sub(bottle, "body", name="cap", pos=(0, 0, spec.cap_centre_height_m))
     # Dry friction is a soft constraint in MuJoCo: on a light cap it would creep at torques well below
-    # frictionloss. A stiff friction constraint and a rotor-like armature keep the creep under 0.5°/s.
+    # frictionloss. A stiff friction constraint and a rotor-like armature kept the creep at 0.2°/s under
+    # 90 % of it; the scene's noslip pass (scene.py) now removes it (0.00°/s). The armature stays: with
+    # the pass, a lighter cap did no better in the twin (docs/evaluation.md).
     sub(
         cap,
         "joint",

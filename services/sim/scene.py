@@ -45,8 +45,11 @@ class SceneConfig:
 
 def _options(root: ET.Element, config: SceneConfig) -> None:
     sub(root, "compiler", angle="radian", autolimits="true", inertiafromgeom="false")
-    # Elliptic cones and a high impedance ratio make dry friction hold without creep: slip is then a
-    # matter of grip force against torque, as on a real cap.
+    # Elliptic cones and a high impedance ratio make dry friction hold: slip is then a matter of grip
+    # force against torque, as on a real cap. The noslip pass removes what the soft contacts still let
+    # drift inside the friction cone: without it a cap crept 0.2°/s under 90 % of its friction torque, and
+    # the fingers crept round the cap while the 10 Hz robot turned it (one version, the same 50 trials:
+    # the whole task 58 % without the pass, 84 % with it; docs/evaluation.md).
     sub(
         root,
         "option",
@@ -56,7 +59,7 @@ def _options(root: ET.Element, config: SceneConfig) -> None:
         impratio=50,
         iterations=60,
         ls_iterations=20,
-        noslip_iterations=0,
+        noslip_iterations=10,
     )
     visual = sub(root, "visual")
     # No shadows, no multisampling, coarse tessellation: CPU rendering at ≥ 20 stereo frames/s.

@@ -50,13 +50,14 @@ def test_the_cap_holds_below_its_required_torque_and_turns_above_it() -> None:
 
     q = home_joint_angles(world, home_tip_poses())
     turned = {}
-    for torque_nm in (0.15, 0.45):
+    for torque_nm in (0.27, 0.45):
         world.reset(EpisodeSetup((0.47, 0.0), 0.0, cap_torque_nm=0.3), q, 0.085)
-        for _ in range(250):  # 0.5 s with a pure torque on the cap
+        for _ in range(1000):  # 2 s with a pure torque on the cap
             world.data.qfrc_applied[world.cap_dof] = torque_nm
             world.step()
         turned[torque_nm] = world.cap_angle_rad()
-    assert abs(turned[0.15]) < np.radians(0.5)
+    # at 90 % of its friction it holds still: the noslip pass leaves no creep (0.3° in 2 s without it)
+    assert abs(turned[0.27]) < np.radians(0.01)
     assert turned[0.45] > np.radians(20)
 
 
