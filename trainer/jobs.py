@@ -71,7 +71,7 @@ class TrainRequest:
     keep_best: int = 1  # the best this many candidates together, kept when they beat the best one alone
     # "start": a candidate runs from the episode's start behind the sets kept for the subtasks before it;
     # "handover": from the demonstration's hand-over to its subtask (trainer.settings.SELECT_FROM)
-    select_from: str = "start"
+    select_from: str = SELECT_FROM[0]
 
 
 @dataclass

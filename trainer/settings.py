@@ -10,7 +10,8 @@ from services.common.errors import ConfigError
 from services.common.keys import KeySpaceError, check_name
 from services.common.task import SUBTASKS as ALL_SUBTASKS
 
-# Where a candidate runs from when candidates are chosen in the twin (trainer.twin_select)
+# Where a candidate runs from when candidates are chosen in the twin (trainer.twin_select); the first
+# is the default
 SELECT_FROM = ("start", "handover")
 
 
@@ -54,7 +55,7 @@ class TrainerSettings:
     select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))
     # "start": each candidate runs from the episode's start behind the sets kept for the subtasks before
     # it; "handover": from the demonstration's hand-over to its subtask (`m2r train --select-from`)
-    select_from: Literal["start", "handover"] = "start"
+    select_from: Literal["start", "handover"] = SELECT_FROM[0]
     # ... and also runs the best `keep_best` together (an ensemble: the robot acts on the mean of their
     # actions), keeping them when they beat the best one alone (`m2r train --keep-best`); the fine-tuning
     # passes after it train the ensemble's first member only.

@@ -77,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--select-from",
         choices=SELECT_FROM,
-        default="start",
+        default=SELECT_FROM[0],
         help="with --candidates: run a candidate from the episode's start behind the sets kept for the "
         "subtasks before it (start, the default), or from the demonstration's hand-over to its subtask",
     )

@@ -26,7 +26,7 @@ version's own GraspBottle (it closed 5-15 mm above the cap's middle there, 0-3 m
 demonstration's; docs/evaluation.md).
 
 With `keep_best` N > 1 the N candidates with the most successes are also run together, as an ensemble
-(the robot acts on the mean of their chains' actions, trainer.policy), from the same hand-overs; the
+(the robot acts on the mean of their chains' actions, trainer.policy), from the same starts; the
 ensemble is kept when it succeeds more often than the best candidate alone (its members in the order of
 their counts, the best first), the best one alone otherwise ("<subtask>.select/ensemble_successes",
 "<subtask>.select/members": how many were kept, "<subtask>.select/member_<j>": which). The ensemble's
