@@ -64,9 +64,11 @@ class TrainRequest:
     keep_checkpoints: bool = False
     progress: bool = True
     # trainer.twin_select: train the networks of `candidates_for` this many times (seeds seed + 1000·m) and
-    # keep the set that succeeds most often in the twin from `select_trials` training episodes
+    # keep the set that succeeds most often in the twin from `select_trials` starts of the selection split
+    # (`select_split` of the episodes, held out of training and validation; 0: training episodes)
     candidates: int = 1
     select_trials: int = 20
+    select_split: float = 0.1  # only with candidates > 1: one set trains on every non-validation episode
     candidates_for: tuple[str, ...] = ()  # the subtasks trained as candidates (empty: all of `subtasks`)
     keep_best: int = 1  # the best this many candidates together, kept when they beat the best one alone
     # "start": a candidate runs from the episode's start behind the sets kept for the subtasks before it;
@@ -154,8 +156,9 @@ def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str
     # the choice among trained candidates (select_trials, keep_best, select_from) does not change them: a
     # run kept with --keep-checkpoints can be chosen from again without training
     unused = ("home", "progress", "keep_checkpoints", "select_trials", "keep_best", "select_from")
-    fields = {k: v for k, v in asdict(request).items() if k not in unused}
+    fields = {k: v for k, v in asdict(request).items() if k not in (*unused, "select_split")}
     fields["episodes"] = sorted(corpus.episodes)
+    fields["held_out"] = sorted(corpus.select_uids)  # what select_split changes: the training split
     fields["shards"] = sorted(r.sha256 for r in corpus.episodes.values())
     fields["parent"] = parent.version if parent else ""
     fields["profile_settings"] = asdict(corpus.profile)  # a profile whose sizes changed is another run
@@ -207,6 +210,7 @@ def run_training(request: TrainRequest) -> TrainOutcome:
             uids=request.episodes,
             normalization=parent.normalization if parent else None,
             progress=request.progress and env.is_main,
+            select_split=request.select_split if request.candidates > 1 else 0.0,
         )
 
     if env.is_main:  # rank 0 fills the decode cache; the others then read it

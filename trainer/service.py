@@ -212,6 +212,7 @@ class TrainerService:
             # candidates train from scratch (trainer.jobs refuses them with init_from)
             candidates=1 if finetune else s.candidates,
             select_trials=s.select_trials,
+            select_split=s.select_split,
             candidates_for=tuple(s.candidates_for),
             keep_best=1 if finetune else s.keep_best,
             select_from=s.select_from,

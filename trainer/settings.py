@@ -48,11 +48,14 @@ class TrainerSettings:
     serve: bool = True
     # A pass that trains from scratch (the first version, or every one with init = "scratch") trains the
     # networks of `candidates_for` (empty: every subtask) this many times from different seeds and keeps,
-    # per subtask, the set with the most successes in the twin from `select_trials` training episodes
+    # per subtask, the set with the most successes in the twin from `select_trials` held-out episodes
     # (`m2r train --candidates`, trainer.twin_select). Fine-tuning passes train one set.
     candidates: int = field(default=1, metadata=limits(min=1, max=64))
     candidates_for: list[str] = field(default_factory=list)
     select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))
+    # the share of the episodes held out of training and validation for that choice (0: choose on training
+    # episodes; `m2r train --select-split`); passes that train one set train on all of them
+    select_split: float = field(default=0.1, metadata=limits(min=0.0, max=0.99))
     # "start": each candidate runs from the episode's start behind the sets kept for the subtasks before
     # it; "handover": from the demonstration's hand-over to its subtask (`m2r train --select-from`)
     select_from: Literal["start", "handover"] = SELECT_FROM[0]

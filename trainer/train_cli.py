@@ -21,7 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-from services.common.cli_args import positive_count, thread_count, torch_threads
+from services.common.cli_args import fraction, positive_count, thread_count, torch_threads
 from services.common.task import ABLATIONS, SUBTASKS
 from trainer.settings import SELECT_FROM
 
@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         metavar="K",
         help="train each subtask's networks K times (seeds seed + 1000·m) and keep the set that succeeds "
-        "most often in the twin from training episodes (default 1: no choice)",
+        "most often in the twin from held-out episodes (--select-split; default 1: no choice)",
     )
     parser.add_argument(
         "--candidates-for",
@@ -73,6 +73,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=20,
         metavar="N",
         help="with --candidates: twin trials per candidate and subtask (default 20)",
+    )
+    parser.add_argument(
+        "--select-split",
+        type=fraction,
+        default=0.1,
+        metavar="F",
+        help="with --candidates: this share of the episodes is held out of training and validation and "
+        "the candidates are chosen there (default 0.1; 0: on training episodes)",
     )
     parser.add_argument(
         "--select-from",
@@ -136,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress and not args.json,
         candidates=args.candidates,
         select_trials=args.select_trials,
+        select_split=args.select_split,
         candidates_for=tuple(args.candidates_for),
         keep_best=args.keep_best,
         select_from=args.select_from,
@@ -181,8 +190,9 @@ def _report(outcome, path: Path, world_size: int, as_json: bool, metric_rows) ->
         f"m2r train: published {result['policy']}/{result['version']} ({path})\n"
         f"  profile {result['profile']} ({result['epochs']} epochs), ablation {result['ablation']}, "
         f"{world_size} process(es), {outcome.elapsed_s:.1f} s\n"
-        f"  data: {data['episodes']} episodes ({data['train_episodes']} train / {data['val_episodes']} val) "
-        f"at {data['rate_hz']:g} Hz, labels {data['labels']}"
+        f"  data: {data['episodes']} episodes ({data['train_episodes']} train / {data['val_episodes']} val"
+        + (f" / {data['select_episodes']} for the choice" if data["select_episodes"] else "")
+        + f") at {data['rate_hz']:g} Hz, labels {data['labels']}"
     )
     for s, n in data["steps"].items():
         print(f"    {s:<12} {n['train']:>6} train steps {n['val']:>6} val steps")

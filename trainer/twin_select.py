@@ -11,14 +11,16 @@ to choose.
 How: the candidates are trained as an ensemble's members (trainer.pipeline: member m at seed + 1000·m,
 on the same split and normalisation). Each candidate's networks are written as a version into a scratch
 registry under the run's directory, loaded as the robot loads a version, and run in the twin from `trials`
-*training* episodes (services.robot.evaluate, the robot's default transition rule and limits), so the
-validation episodes stay untouched for `m2r eval`. The subtasks are chosen in the task's order, and a
-candidate runs from the episode's start behind the sets already kept for the subtasks before it
-(`chain`, the default), so it is judged from the hand-overs the robot's own earlier networks leave it;
-where those were not trained in this run (`m2r train --subtask GraspCap`), or with `chain` off, it runs
-from the demonstration's hand-over. Per subtask the candidate with the most successes (cumulative, up to
-its subtask) is kept (the lowest seed on a tie) and written as the version's one set of that subtask; the
-metrics record every candidate's count ("<subtask>.select/successes_<m>").
+starts of the *selection split* (services.robot.evaluate, the robot's default transition rule and limits):
+episodes held out of training and validation (trainer.dataset.build, `m2r train --select-split`, 10 % by
+default), so the choice sees bottle poses no candidate was fitted to and the validation episodes stay
+untouched for `m2r eval`; with no selection split, training episodes. The subtasks are chosen in the
+task's order, and a candidate runs from the episode's start behind the sets already kept for the
+subtasks before it (`chain`, the default), so it is judged from the hand-overs the robot's own earlier
+networks leave it; where those were not trained in this run (`m2r train --subtask GraspCap`), or with
+`chain` off, it runs from the demonstration's hand-over. Per subtask the candidate with the most
+successes (cumulative, up to its subtask) is kept (the lowest seed on a tie) and written as the version's
+one set of that subtask; the metrics record every candidate's count ("<subtask>.select/successes_<m>").
 
 Why the chain: the GraspCap candidate that grasped the cap in 20 of 20 training starts from the
 demonstration's hand-over, and in 44 of 50 validation starts, grasped it in 18 of 47 after the same
@@ -161,16 +163,21 @@ def select_candidates(
 
 
 class TwinScorer:
-    """Scores a candidate by running it in the twin from `trials` training episodes (seeded pick; every
-    episode once before any twice) up to the end of `subtask`: from the demonstration's hand-over to the
+    """Scores a candidate by running it in the twin from `trials` starts of the selection split's episodes
+    (the training episodes' when it has none; a seeded pick, every episode once before any twice) up to
+    the end of `subtask`: from the demonstration's hand-over to the
     first subtask the policy holds (the episode's start when it holds every subtask up to `subtask`)."""
 
     def __init__(self, corpus, scratch: Path, *, trials: int, seed: int, progress: bool = True) -> None:
         if trials < 1:
             raise ConfigError(f"--select-trials must be at least 1, got {trials}")
-        records = [corpus.episodes[u] for u in corpus.train_uids if corpus.episodes[u].seed is not None]
+        self.source = "selection" if corpus.select_uids else "training"
+        uids = corpus.select_uids or corpus.train_uids
+        records = [corpus.episodes[u] for u in uids if corpus.episodes[u].seed is not None]
         if not records:
-            raise ConfigError("choosing candidates in the twin needs training episodes with simulator seeds")
+            raise ConfigError(
+                f"choosing candidates in the twin needs {self.source} episodes with simulator seeds"
+            )
         self.bottle = Counter(r.bottle.upper() for r in records).most_common(1)[0][0]
         records = [r for r in records if r.bottle.upper() == self.bottle]
         rng = np.random.default_rng([seed, 17])
@@ -210,7 +217,7 @@ class TwinScorer:
         )
         starts = []
         for seed, uid in self.episodes:
-            starts.append(E.TrialStart(seed, "training", uid, repeat=sum(s.seed == seed for s in starts)))
+            starts.append(E.TrialStart(seed, self.source, uid, repeat=sum(s.seed == seed for s in starts)))
         with tqdm(
             total=len(starts), desc=f"{subtask} {mv.version} in the twin", disable=not self.progress
         ) as bar:

@@ -1,5 +1,5 @@
 """Flags every service shares (`--config`, `--connect`) and how they combine with the config file, and the
-`--threads` of the commands that run torch, and counts that must be positive."""
+`--threads` of the commands that run torch, and counts that must be positive and shares."""
 
 from __future__ import annotations
 
@@ -31,6 +31,17 @@ def thread_count(text: str) -> int:
 def positive_count(text: str) -> int:
     """argparse type of a count that must be at least 1 (--candidates, --select-trials)."""
     return _count(text, 1)
+
+
+def fraction(text: str) -> float:
+    """argparse type of a share in [0, 1) (--select-split)."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 <= x < 1:
+        raise argparse.ArgumentTypeError(f"{x:g}: must be in [0, 1)")
+    return x
 
 
 def torch_threads(requested: int) -> int:

@@ -86,8 +86,8 @@ def reason_category(reason: str) -> str:
 @dataclass(frozen=True)
 class TrialStart:
     seed: int
-    # "validation" (a validation episode's start), "region" (a seeded draw) or "training" (a training
-    # episode's: trainer.twin_select chooses among candidates on those)
+    # "validation" (a validation episode's start), "region" (a seeded draw), or "selection" / "training"
+    # (an episode of the selection split or of training: trainer.twin_select chooses candidates there)
     source: str
     episode_uid: str = ""
     repeat: int = 0  # how many trials used this start before (TwinRobot.repeat: another arm start, noise)

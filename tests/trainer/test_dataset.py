@@ -16,7 +16,7 @@ from tests.trainer.conftest import copy_home, episodes_of
 from trainer import batch as K
 from trainer.dataset import build as build_mod
 from trainer.dataset import episode as episode_mod
-from trainer.dataset.build import build_corpus, split_episodes
+from trainer.dataset.build import build_corpus, hold_out, split_episodes
 from trainer.dataset.episode import DatasetError, EpisodeStreams, cache_path, load_cache
 from trainer.dataset.steps import episode_steps
 from trainer.dataset.torch_data import StepDataset, fit_normalization
@@ -308,3 +308,33 @@ def test_the_split_is_by_episode_seeded_and_stable_as_episodes_arrive() -> None:
     for n in (2, 4, 16, 20):
         small_train, small_val = split_episodes(uids[:n], 0.1, seed=0)
         assert len(small_val) == max(1, round(0.1 * n)) and len(small_train) == n - len(small_val)
+
+
+def test_the_selection_split_is_held_out_of_training_seeded_and_leaves_validation_alone() -> None:
+    uids = [f"{i:032x}" for i in range(200)]
+    train, _ = split_episodes(uids, 0.1, seed=0)
+    kept, held = hold_out(train, 0.1, len(uids), seed=0)
+    assert len(held) == 20 and len(kept) + len(held) == len(train) and not set(held) & set(kept)
+    assert kept == [u for u in train if u in set(kept)]  # the given order
+    assert hold_out(train, 0.1, len(uids), seed=0) == (kept, held)
+    assert hold_out(train, 0.1, len(uids), seed=1)[1] != held
+    assert hold_out(train, 0.0, len(uids), seed=0) == (train, [])
+    assert hold_out(train[:3], 0.1, 4, seed=0)[1] and len(hold_out(train[:3], 0.1, 4, seed=0)[1]) == 1
+    assert hold_out(train[:1], 0.5, 2, seed=0) == (train[:1], [])  # one episode stays in training
+
+
+def test_held_out_episodes_train_nothing_and_are_named_for_the_choice(
+    recorded_home: Path, tmp_path: Path
+) -> None:
+    home = copy_home(recorded_home, tmp_path / "home")
+    subtasks = ("GraspBottle",)
+    whole = build_corpus(home, SMOKE, subtasks)
+    corpus = build_corpus(home, SMOKE, subtasks, select_split=0.25)
+    (held,) = corpus.select_uids
+    assert held in whole.train_uids and held in corpus.episodes  # its seed and shard stay known
+    assert corpus.val_uids == whole.val_uids and set(corpus.train_uids) == set(whole.train_uids) - {held}
+    assert len(corpus.train["GraspBottle"]) < len(whole.train["GraspBottle"])
+    assert len(corpus.val["GraspBottle"]) == len(whole.val["GraspBottle"])
+    assert corpus.description(0)["select_episodes"] == [held] and corpus.summary()["select_episodes"] == 1
+    with pytest.raises(DatasetError, match="selection split's fraction must be in \\[0, 1\\), got 1"):
+        build_corpus(home, SMOKE, subtasks, select_split=1.0)

@@ -214,6 +214,11 @@ def test_m2r_train_refuses_bad_candidate_counts(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit) as exit_:
         m2r_main(["train", "--data", str(tmp_path), "--candidates", "0"])
     assert exit_.value.code == 2 and "--candidates" in capsys.readouterr().err
+    for bad, why in (("1", "1: must be in [0, 1)"), ("half", "'half' is not a number")):
+        with pytest.raises(SystemExit) as exit_:
+            m2r_main(["train", "--data", str(tmp_path), "--select-split", bad])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and "--select-split" in err and why in err, err
 
 
 def test_m2r_train_refuses_candidates_it_cannot_train_or_choose(tmp_path: Path, capsys) -> None:
@@ -242,6 +247,8 @@ def test_a_run_is_chosen_from_again_without_training_when_only_the_choice_change
     assert run_key(TrainRequest(**base, select_trials=40, keep_best=3), corpus, None) == key
     assert run_key(TrainRequest(**{**base, "candidates": 4}), corpus, None) != key
     assert run_key(TrainRequest(**base, seed=1), corpus, None) != key
+    held_out = build_corpus(home, get_profile("smoke"), ("GraspBottle",), select_split=0.1)
+    assert run_key(TrainRequest(**base), held_out, None) != key  # another training split
 
 
 def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set(
@@ -253,10 +260,12 @@ def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set
 
     runs: list[tuple[tuple[str, ...], str, str]] = []
     counted: list[tuple[int, int]] = []  # per run: trials, and those whose last subtask counts
+    started: set[tuple[str, str]] = set()  # (source, episode) of every start
     real = E.evaluate
 
     def watched(loaded, config, starts, **kw):
         runs.append((tuple(loaded.policy.subtasks), config.handoff, config.until))
+        started.update((s.source, s.episode_uid) for s in starts)
         ev = real(loaded, config, starts, **kw)
         counted.append((len(ev.trials), sum(t.cumulative[config.until] for t in ev.trials)))
         assert all(t.cumulative[config.until] <= t.success["GraspBottle"] for t in ev.trials)
@@ -283,6 +292,11 @@ def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set
     m = outcome.metrics
     assert [m[f"GraspCap.select/successes_{i}"] for i in range(2)] == [c for _, c in counted[2:]]
     assert all(n == 2 for n, _ in counted)
+    # the choice ran from the held-out episode (4 episodes: 2 train, 1 validation, 1 for the choice)
+    (held,) = outcome.corpus.select_uids
+    assert (
+        started == {("selection", held)} and held not in outcome.corpus.train_uids + outcome.corpus.val_uids
+    )
     runs.clear()
     run_training(replace(request, select_from="handover"))  # the same run's checkpoints, chosen again
     assert (

@@ -12,6 +12,12 @@ parent's validation data), and when those are fewer than round(val_fraction · n
 the validation split up to that count (these may move to training as the core grows); with ≥ 2 episodes
 at least one is validation and one training.
 
+Selection split (`select_split`, for `m2r train --candidates`): round(select_split · n) of the
+training episodes (at least one, and one stays in training), those with the lowest
+sha256("select:<seed>:<uid>"), are held out of training too, so the candidates are chosen on bottle
+poses none of them was fitted to (trainer.twin_select); validation stays as it is (the same split as
+without it).
+
 Global/local labels (`labels`): "auto" uses the simulator's ground truth where every step has it, else the
 episode's label file (trainer.labels.store); "truth" only ground truth; "files" only label files (the
 real-data path, also on sim data). In dual action (GraspCap) an episode without labels is left out of that
@@ -84,6 +90,16 @@ def split_episodes(uids: Sequence[str], val_fraction: float, seed: int) -> tuple
     return [u for u in uids if u not in val], [u for u in uids if u in val]
 
 
+def hold_out(train: Sequence[str], fraction: float, total: int, seed: int) -> tuple[list[str], list[str]]:
+    """(train, held out): round(fraction · total) of `train` (at least one when fraction > 0, at most all
+    but one), the lowest sha256("select:<seed>:<uid>"), in the given order."""
+    count = max(round(fraction * total), 1) if fraction > 0 else 0
+    count = max(0, min(count, len(train) - 1))
+    digest = {u: hashlib.sha256(f"select:{seed}:{u}".encode()).digest() for u in train}
+    held = set(sorted(train, key=digest.__getitem__)[:count])
+    return [u for u in train if u not in held], [u for u in train if u in held]
+
+
 def episode_phase(
     home: Path, uid: str, table: StepTable, mode: str, rate_hz: float, notes: list[str]
 ) -> tuple[np.ndarray, bool, str]:
@@ -118,6 +134,7 @@ class Corpus:
     train: dict[str, StepDataset]
     val: dict[str, StepDataset | None]
     normalization: Normalization
+    select_uids: list[str] = field(default_factory=list)  # neither trained nor validated on: for the choice
     label_sources: dict[str, dict[str, str]] = field(default_factory=dict)  # subtask → uid → source
     notes: list[str] = field(default_factory=list)
     seed: int = 0  # the split's, also the state noise's (trainer.dataset.augment)
@@ -160,6 +177,7 @@ class Corpus:
             "val_fraction": self.profile.val_fraction,
             "train_episodes": list(self.train_uids),
             "val_episodes": list(self.val_uids),
+            "select_episodes": list(self.select_uids),
         }
 
     def summary(self) -> dict:
@@ -167,6 +185,7 @@ class Corpus:
             "episodes": len(self.episodes),
             "train_episodes": len(self.train_uids),
             "val_episodes": len(self.val_uids),
+            "select_episodes": len(self.select_uids),
             "rate_hz": self.rate_hz,
             "labels": self.labels,
             "steps": {
@@ -209,10 +228,14 @@ def build_corpus(
     use_cache: bool = True,
     progress: bool = False,
     max_age_s: float = 0.5,
+    select_split: float = 0.0,
 ) -> Corpus:
     """Datasets of `subtasks` from M2R_HOME's catalog. Normalisation stats are fitted on the training
-    split; those that `normalization` also has are kept from it (fine-tuning keeps the parent's stats)."""
+    split; those that `normalization` also has are kept from it (fine-tuning keeps the parent's stats).
+    `select_split` of the episodes are held out of both splits (see the module docstring)."""
     home = Path(home)
+    if not 0 <= select_split < 1:
+        raise DatasetError(f"the selection split's fraction must be in [0, 1), got {select_split}")
     if labels not in LABEL_MODES:
         raise DatasetError(f"unknown label mode {labels!r}; known: {', '.join(LABEL_MODES)}")
     if rate_hz <= 0:
@@ -235,13 +258,15 @@ def build_corpus(
     notes: list[str] = [f"{uid}: left out, unreadable: {why}" for uid, why in unreadable.items()]
     uid_list = [r.episode_uid for r in records if r.episode_uid not in unreadable]
     train_uids, val_uids = split_episodes(uid_list, profile.val_fraction, seed)
+    train_uids, select_uids = hold_out(train_uids, select_split, len(uid_list), seed)
+    held_out = set(select_uids)
     per_split: dict[str, dict[str, list[StepTable]]] = {s: {"train": [], "val": []} for s in subtasks}
     phases: dict[str, dict[str, list[np.ndarray]]] = {s: {"train": [], "val": []} for s in subtasks}
     known_flags: dict[str, dict[str, list[np.ndarray]]] = {s: {"train": [], "val": []} for s in subtasks}
     sources: dict[str, dict[str, str]] = {s: {} for s in subtasks}
     val_set = set(val_uids)
     targets = {s: profile.action_target(s) for s in subtasks}  # what each subtask's action nets learn
-    for uid in uid_list:
+    for uid in (u for u in uid_list if u not in held_out):
         split = "val" if uid in val_set else "train"
         for subtask, spec in specs.items():
             streams = by_size[scoped[subtask].view_size][uid]
@@ -296,7 +321,7 @@ def build_corpus(
                 global_size=profile.global_size,
                 target=targets[s],
             )
-    used = {uid for s in subtasks for uid in sources[s]}
+    used = {uid for s in subtasks for uid in sources[s]} | held_out  # the choice uses the held out
     return Corpus(
         home=home,
         profile=profile,
@@ -306,6 +331,7 @@ def build_corpus(
         episodes={r.episode_uid: r for r in records if r.episode_uid in used},
         train_uids=[u for u in train_uids if u in used],
         val_uids=[u for u in val_uids if u in used],
+        select_uids=select_uids,
         train=train,
         val=val,
         normalization=normalization,
