@@ -38,7 +38,7 @@ from trainer.policy import image_sizes
 from trainer.policy_spec import SUBTASKS, SubtaskSpec, subtask_spec
 from trainer.profiles import Profile, get_profile
 from trainer.registry import aliases, signing, store
-from trainer.settings import SELECT_FROM
+from trainer.settings import SELECT_FROM, SELECT_STARTS
 from trainer.twin_select import SCRATCH_POLICY, TwinScorer, candidate_profile, select_candidates
 
 log = logging.getLogger("m2r.trainer.jobs")
@@ -74,6 +74,14 @@ class TrainRequest:
     # "start": a candidate runs from the episode's start behind the sets kept for the subtasks before it;
     # "handover": from the demonstration's hand-over to its subtask (trainer.settings.SELECT_FROM)
     select_from: str = SELECT_FROM[0]
+    # "episodes": the trials start from the selection split's episodes (training's without one); "region":
+    # from fresh draws from the bottle region, so nothing is held out (trainer.settings.SELECT_STARTS)
+    select_starts: str = SELECT_STARTS[0]
+
+    def held_out_share(self) -> float:
+        """The share of episodes kept out of training for the choice (none without a choice or on region
+        draws)."""
+        return self.select_split if self.candidates > 1 and self.select_starts == "episodes" else 0.0
 
 
 @dataclass
@@ -155,10 +163,19 @@ def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str
     h = hashlib.sha256()
     # the choice among trained candidates (select_trials, keep_best, select_from) does not change them: a
     # run kept with --keep-checkpoints can be chosen from again without training
-    unused = ("home", "progress", "keep_checkpoints", "select_trials", "keep_best", "select_from")
+    unused = (
+        "home",
+        "progress",
+        "keep_checkpoints",
+        "select_trials",
+        "keep_best",
+        "select_from",
+        "select_starts",
+    )
     fields = {k: v for k, v in asdict(request).items() if k not in (*unused, "select_split")}
     fields["episodes"] = sorted(corpus.episodes)
-    fields["held_out"] = sorted(corpus.select_uids)  # what select_split changes: the training split
+    if corpus.select_uids:  # what select_split changes: the training split
+        fields["held_out"] = sorted(corpus.select_uids)
     fields["shards"] = sorted(r.sha256 for r in corpus.episodes.values())
     fields["parent"] = parent.version if parent else ""
     fields["profile_settings"] = asdict(corpus.profile)  # a profile whose sizes changed is another run
@@ -190,6 +207,17 @@ def run_training(request: TrainRequest) -> TrainOutcome:
         )
     if request.select_from not in SELECT_FROM:
         raise ConfigError(f"select_from {request.select_from!r}: one of {', '.join(SELECT_FROM)}")
+    if request.select_starts not in SELECT_STARTS:
+        raise ConfigError(f"select_starts {request.select_starts!r}: one of {', '.join(SELECT_STARTS)}")
+    if (
+        request.candidates > 1
+        and request.select_starts == "region"
+        and (request.select_from != "start" or request.subtasks[0] != SUBTASKS[0])
+    ):
+        raise ConfigError(
+            "candidates chosen on region draws run from the task's start, behind the kept sets "
+            f"(--select-from start, with {SUBTASKS[0]} trained too): a draw has no demonstration to hand over"
+        )
     if request.candidates > 1 and request.init_from:
         raise ConfigError("candidates train from scratch; fine-tuning (init_from) trains one set")
     parent = None
@@ -210,7 +238,7 @@ def run_training(request: TrainRequest) -> TrainOutcome:
             uids=request.episodes,
             normalization=parent.normalization if parent else None,
             progress=request.progress and env.is_main,
-            select_split=request.select_split if request.candidates > 1 else 0.0,
+            select_split=request.held_out_share(),
         )
 
     if env.is_main:  # rank 0 fills the decode cache; the others then read it
@@ -235,6 +263,7 @@ def run_training(request: TrainRequest) -> TrainOutcome:
             run_dir / SCRATCH_POLICY,
             trials=request.select_trials,
             seed=request.seed,
+            starts=request.select_starts,
             progress=request.progress,
         )
         trained = select_candidates(

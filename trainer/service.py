@@ -216,6 +216,7 @@ class TrainerService:
             candidates_for=tuple(s.candidates_for),
             keep_best=1 if finetune else s.keep_best,
             select_from=s.select_from,
+            select_starts=s.select_starts,
         )
         how = f"fine-tuning {latest}" if finetune else "from scratch"
         if request.candidates > 1:

@@ -13,6 +13,9 @@ from services.common.task import SUBTASKS as ALL_SUBTASKS
 # Where a candidate runs from when candidates are chosen in the twin (trainer.twin_select); the first
 # is the default
 SELECT_FROM = ("start", "handover")
+# What a candidate's trials start from: episodes (the selection split's, else training's) or fresh seeded
+# draws from the bottle region (no demonstration: only from the task's start); the first is the default
+SELECT_STARTS = ("episodes", "region")
 
 
 @dataclass
@@ -56,6 +59,9 @@ class TrainerSettings:
     # the share of the episodes held out of training and validation for that choice (0: choose on training
     # episodes; `m2r train --select-split`); passes that train one set train on all of them
     select_split: float = field(default=0.1, metadata=limits(min=0.0, max=0.99))
+    # "episodes": those episodes' starts; "region": fresh draws from the bottle region instead (no episode
+    # is held out then; `m2r train --select-starts`)
+    select_starts: Literal["episodes", "region"] = SELECT_STARTS[0]
     # "start": each candidate runs from the episode's start behind the sets kept for the subtasks before
     # it; "handover": from the demonstration's hand-over to its subtask (`m2r train --select-from`)
     select_from: Literal["start", "handover"] = SELECT_FROM[0]

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from services.common.cli_args import fraction, positive_count, thread_count, torch_threads
 from services.common.task import ABLATIONS, SUBTASKS
-from trainer.settings import SELECT_FROM
+from trainer.settings import SELECT_FROM, SELECT_STARTS
 
 SUBTASK_CHOICES = ("all", *SUBTASKS)
 
@@ -83,6 +83,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the candidates are chosen there (default 0.1; 0: on training episodes)",
     )
     parser.add_argument(
+        "--select-starts",
+        choices=SELECT_STARTS,
+        default=SELECT_STARTS[0],
+        help="with --candidates: start the trials from those episodes (the default) or from fresh draws "
+        "from the bottle region (region: nothing held out; needs --select-from start)",
+    )
+    parser.add_argument(
         "--select-from",
         choices=SELECT_FROM,
         default=SELECT_FROM[0],
@@ -101,7 +108,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--keep-checkpoints",
         action="store_true",
         help="keep M2R_HOME/runs/<run> afterwards (the same command with another --keep-best, "
-        "--select-trials or --select-from then chooses again without training)",
+        "--select-trials, --select-from or --select-starts then chooses again without training)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -148,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         candidates_for=tuple(args.candidates_for),
         keep_best=args.keep_best,
         select_from=args.select_from,
+        select_starts=args.select_starts,
     )
     env = dist.init()
     try:

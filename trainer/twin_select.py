@@ -55,6 +55,9 @@ from trainer.profiles import Profile
 log = logging.getLogger("m2r.trainer.twin_select")
 
 SCRATCH_POLICY = "candidates"
+# The seeds of the region draws candidates are chosen on (`--select-starts region`): above those of `m2r
+# eval --starts region` (services.robot.evaluate.EVAL_SEED_BASE, 2⁴⁰) and of the recorded episodes
+REGION_SEED_BASE = 1 << 41
 
 # (a policy holding one candidate set for `subtask`, or an ensemble of several, the subtask) → successes
 Scorer = Callable[[TrainedPolicy, str], int]
@@ -163,16 +166,26 @@ def select_candidates(
 
 
 class TwinScorer:
-    """Scores a candidate by running it in the twin from `trials` starts of the selection split's episodes
-    (the training episodes' when it has none; a seeded pick, every episode once before any twice) up to
-    the end of `subtask`: from the demonstration's hand-over to the
-    first subtask the policy holds (the episode's start when it holds every subtask up to `subtask`)."""
+    """Scores a candidate by running it in the twin from `trials` starts up to the end of `subtask`: with
+    `starts` "episodes" the selection split's episodes (the training episodes' when it has none; a seeded
+    pick, every episode once before any twice), with "region" fresh seeded draws from the bottle region
+    (REGION_SEED_BASE: none of them an evaluation's or an episode's); from the demonstration's hand-over
+    to the first subtask the policy holds (the start when it holds every subtask up to `subtask`)."""
 
-    def __init__(self, corpus, scratch: Path, *, trials: int, seed: int, progress: bool = True) -> None:
+    def __init__(
+        self,
+        corpus,
+        scratch: Path,
+        *,
+        trials: int,
+        seed: int,
+        starts: str = "episodes",
+        progress: bool = True,
+    ) -> None:
         if trials < 1:
             raise ConfigError(f"--select-trials must be at least 1, got {trials}")
-        self.source = "selection" if corpus.select_uids else "training"
-        uids = corpus.select_uids or corpus.train_uids
+        self.source = "region" if starts == "region" else "selection" if corpus.select_uids else "training"
+        uids = corpus.train_uids if starts == "region" else corpus.select_uids or corpus.train_uids
         records = [corpus.episodes[u] for u in uids if corpus.episodes[u].seed is not None]
         if not records:
             raise ConfigError(
@@ -180,11 +193,14 @@ class TwinScorer:
             )
         self.bottle = Counter(r.bottle.upper() for r in records).most_common(1)[0][0]
         records = [r for r in records if r.bottle.upper() == self.bottle]
-        rng = np.random.default_rng([seed, 17])
-        picks: list[int] = []
-        while len(picks) < trials:
-            picks.extend(int(i) for i in rng.permutation(len(records)))
-        self.episodes = [(int(records[i].seed), records[i].episode_uid) for i in picks[:trials]]
+        if self.source == "region":
+            self.episodes = [(REGION_SEED_BASE + seed * 100_000 + i, "") for i in range(trials)]
+        else:
+            rng = np.random.default_rng([seed, 17])
+            picks: list[int] = []
+            while len(picks) < trials:
+                picks.extend(int(i) for i in rng.permutation(len(records)))
+            self.episodes = [(int(records[i].seed), records[i].episode_uid) for i in picks[:trials]]
         self.corpus, self.scratch, self.seed, self.progress = corpus, Path(scratch), seed, progress
 
     def __call__(self, one: TrainedPolicy, subtask: str) -> int:

@@ -18,7 +18,7 @@ from trainer.pipeline import publish_policy, train_policy
 from trainer.policy import Policy
 from trainer.profiles import get_profile
 from trainer.registry import signing, store
-from trainer.twin_select import candidate_profile, select_candidates
+from trainer.twin_select import REGION_SEED_BASE, candidate_profile, select_candidates
 
 
 @pytest.fixture(scope="module")
@@ -244,7 +244,10 @@ def test_a_run_is_chosen_from_again_without_training_when_only_the_choice_change
     corpus = build_corpus(home, get_profile("smoke"), ("GraspBottle",))
     base = dict(home=home, profile="smoke", subtasks=("GraspBottle",), candidates=3)
     key = run_key(TrainRequest(**base, select_trials=2, keep_best=1), corpus, None)
-    assert run_key(TrainRequest(**base, select_trials=40, keep_best=3), corpus, None) == key
+    assert (
+        run_key(TrainRequest(**base, select_trials=40, keep_best=3, select_starts="region"), corpus, None)
+        == key
+    )
     assert run_key(TrainRequest(**{**base, "candidates": 4}), corpus, None) != key
     assert run_key(TrainRequest(**base, seed=1), corpus, None) != key
     held_out = build_corpus(home, get_profile("smoke"), ("GraspBottle",), select_split=0.1)
@@ -261,11 +264,13 @@ def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set
     runs: list[tuple[tuple[str, ...], str, str]] = []
     counted: list[tuple[int, int]] = []  # per run: trials, and those whose last subtask counts
     started: set[tuple[str, str]] = set()  # (source, episode) of every start
+    seeds: set[int] = set()
     real = E.evaluate
 
     def watched(loaded, config, starts, **kw):
         runs.append((tuple(loaded.policy.subtasks), config.handoff, config.until))
         started.update((s.source, s.episode_uid) for s in starts)
+        seeds.update(s.seed for s in starts)
         ev = real(loaded, config, starts, **kw)
         counted.append((len(ev.trials), sum(t.cumulative[config.until] for t in ev.trials)))
         assert all(t.cumulative[config.until] <= t.success["GraspBottle"] for t in ev.trials)
@@ -304,3 +309,21 @@ def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set
         == [(("GraspBottle",), "GraspBottle", "GraspBottle")] * 2
         + [(("GraspCap",), "GraspCap", "GraspCap")] * 2
     )
+    # on region draws: nothing held out, the same chain, every trial from a fresh seeded draw
+    runs.clear(), started.clear(), seeds.clear()
+    region = run_training(replace(request, select_starts="region"))
+    assert region.corpus.select_uids == [] and len(region.corpus.train_uids) == 3
+    assert (
+        runs
+        == [(("GraspBottle",), "GraspBottle", "GraspBottle")] * 2 + [(chained, "GraspBottle", "GraspCap")] * 2
+    )
+    assert started == {("region", "")} and seeds == {REGION_SEED_BASE, REGION_SEED_BASE + 1}
+
+
+def test_region_draws_are_refused_where_a_candidate_would_start_from_a_hand_over(tmp_path: Path) -> None:
+    base = TrainRequest(home=tmp_path, policy=POLICY, profile="smoke", candidates=2, select_starts="region")
+    for request in (replace(base, select_from="handover"), replace(base, subtasks=("GraspCap",))):
+        with pytest.raises(ConfigError, match="a draw has no demonstration to hand over"):
+            run_training(request)
+    with pytest.raises(ConfigError, match="select_starts 'fresh': one of episodes, region"):
+        run_training(replace(base, select_starts="fresh"))
