@@ -68,7 +68,7 @@ class TrainRequest:
     # (`select_split` of the episodes, held out of training and validation; 0: training episodes)
     candidates: int = 1
     select_trials: int = 20
-    select_split: float = 0.1  # only with candidates > 1: one set trains on every non-validation episode
+    select_split: float = 0.0  # only with candidates > 1: one set trains on every non-validation episode
     candidates_for: tuple[str, ...] = ()  # the subtasks trained as candidates (empty: all of `subtasks`)
     keep_best: int = 1  # the best this many candidates together, kept when they beat the best one alone
     # "start": a candidate runs from the episode's start behind the sets kept for the subtasks before it;

@@ -58,7 +58,7 @@ class TrainerSettings:
     select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))
     # the share of the episodes held out of training and validation for that choice (0: choose on training
     # episodes; `m2r train --select-split`); passes that train one set train on all of them
-    select_split: float = field(default=0.1, metadata=limits(min=0.0, max=0.99))
+    select_split: float = field(default=0.0, metadata=limits(min=0.0, max=0.99))
     # "episodes": those episodes' starts; "region": fresh draws from the bottle region instead (no episode
     # is held out then; `m2r train --select-starts`)
     select_starts: Literal["episodes", "region"] = SELECT_STARTS[0]

@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         metavar="K",
         help="train each subtask's networks K times (seeds seed + 1000·m) and keep the set that succeeds "
-        "most often in the twin from held-out episodes (--select-split; default 1: no choice)",
+        "most often in the twin (--select-starts, --select-split; default 1: no choice)",
     )
     parser.add_argument(
         "--candidates-for",
@@ -77,10 +77,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--select-split",
         type=fraction,
-        default=0.1,
+        default=0.0,
         metavar="F",
         help="with --candidates: this share of the episodes is held out of training and validation and "
-        "the candidates are chosen there (default 0.1; 0: on training episodes)",
+        "the candidates are chosen there (default 0: on training episodes)",
     )
     parser.add_argument(
         "--select-starts",

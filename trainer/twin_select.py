@@ -10,17 +10,19 @@ to choose.
 
 How: the candidates are trained as an ensemble's members (trainer.pipeline: member m at seed + 1000·m,
 on the same split and normalisation). Each candidate's networks are written as a version into a scratch
-registry under the run's directory, loaded as the robot loads a version, and run in the twin from `trials`
-starts of the *selection split* (services.robot.evaluate, the robot's default transition rule and limits):
-episodes held out of training and validation (trainer.dataset.build, `m2r train --select-split`, 10 % by
-default), so the choice sees bottle poses no candidate was fitted to and the validation episodes stay
-untouched for `m2r eval`; with no selection split, training episodes. The subtasks are chosen in the
-task's order, and a candidate runs from the episode's start behind the sets already kept for the
-subtasks before it (`chain`, the default), so it is judged from the hand-overs the robot's own earlier
-networks leave it; where those were not trained in this run (`m2r train --subtask GraspCap`), or with
-`chain` off, it runs from the demonstration's hand-over. Per subtask the candidate with the most
-successes (cumulative, up to its subtask) is kept (the lowest seed on a tie) and written as the version's
-one set of that subtask; the metrics record every candidate's count ("<subtask>.select/successes_<m>").
+registry under the run's directory, loaded as the robot loads a version, and run in the twin
+(services.robot.evaluate, the robot's default transition rule and limits) from `trials` starts that are
+never validation episodes, so those stay untouched for `m2r eval`: training episodes (the default); or
+the episodes of a selection split (`m2r train --select-split F`: that share held out of training and
+validation, trainer.dataset.build); or fresh seeded draws from the bottle region (`--select-starts
+region`: nothing held out, only from the task's start). The last two are bottle poses no candidate was
+fitted to. The subtasks are chosen in the task's order, and a candidate runs from the episode's start
+behind the sets already kept for the subtasks before it (`chain`, the default), so it is judged from the
+hand-overs the robot's own earlier networks leave it; where those were not trained in this run (`m2r
+train --subtask GraspCap`), or with `chain` off, it runs from the demonstration's hand-over. Per subtask
+the candidate with the most successes (cumulative, up to its subtask) is kept (the lowest seed on a tie)
+and written as the version's one set of that subtask; the metrics record every candidate's count
+("<subtask>.select/successes_<m>").
 
 Why the chain: the GraspCap candidate that grasped the cap in 20 of 20 training starts from the
 demonstration's hand-over, and in 44 of 50 validation starts, grasped it in 18 of 47 after the same

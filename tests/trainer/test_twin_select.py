@@ -287,6 +287,7 @@ def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set
         progress=False,
         candidates=2,
         select_trials=2,
+        select_split=0.25,
     )
     outcome = run_training(request)
     chained = ("GraspBottle", "GraspCap")
