@@ -298,7 +298,7 @@ def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set
     m = outcome.metrics
     assert [m[f"GraspCap.select/successes_{i}"] for i in range(2)] == [c for _, c in counted[2:]]
     assert all(n == 2 for n, _ in counted)
-    # the choice ran from the held-out episode (4 episodes: 2 train, 1 validation, 1 for the choice)
+    # the choice ran from the held-out episode (one of the 4: the rest train or validate)
     (held,) = outcome.corpus.select_uids
     assert (
         started == {("selection", held)} and held not in outcome.corpus.train_uids + outcome.corpus.val_uids
@@ -313,7 +313,10 @@ def test_a_chained_candidate_runs_in_the_twin_from_the_start_behind_the_kept_set
     # on region draws: nothing held out, the same chain, every trial from a fresh seeded draw
     runs.clear(), started.clear(), seeds.clear()
     region = run_training(replace(request, select_starts="region"))
-    assert region.corpus.select_uids == [] and len(region.corpus.train_uids) == 3
+    assert region.corpus.select_uids == [] and set(region.corpus.train_uids) == {
+        *outcome.corpus.train_uids,
+        held,
+    }
     assert (
         runs
         == [(("GraspBottle",), "GraspBottle", "GraspBottle")] * 2 + [(chained, "GraspBottle", "GraspCap")] * 2
