@@ -86,6 +86,15 @@ class TrainerSettings:
             raise ConfigError(
                 f"trainer.keep_best = {self.keep_best}: at most trainer.candidates ({self.candidates})"
             )
+        if (
+            self.candidates > 1
+            and self.select_starts == "region"
+            and (self.select_from != "start" or self.subtasks[0] != ALL_SUBTASKS[0])
+        ):
+            raise ConfigError(
+                'trainer.select_starts = "region": needs select_from = "start" and '
+                f"{ALL_SUBTASKS[0]} first in trainer.subtasks (a draw has no demonstration to hand over)"
+            )
         for i, s in enumerate(self.candidates_for):
             if s not in self.subtasks:
                 trained = ", ".join(self.subtasks)

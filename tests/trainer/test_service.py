@@ -54,6 +54,12 @@ def test_settings_are_validated_from_the_config_file(tmp_path: Path) -> None:
         ("candidates = 0", "must be >= 1"),
         ("candidates = 2\nkeep_best = 3", r"trainer.keep_best = 3: at most trainer.candidates \(2\)"),
         (
+            'candidates = 2\nselect_starts = "region"\nselect_from = "handover"',
+            "no demonstration to hand over",
+        ),
+        ('candidates = 2\nselect_starts = "region"\nsubtasks = ["GraspCap"]', "GraspBottle first"),
+        ("select_split = 1.0", "must be <= 0.99"),
+        (
             'subtasks = ["GraspBottle"]\ncandidates_for = ["Rotate"]',
             r"trainer.candidates_for\[0\] = 'Rotate'",
         ),
