@@ -38,7 +38,7 @@ from trainer.policy import image_sizes
 from trainer.policy_spec import SUBTASKS, SubtaskSpec, subtask_spec
 from trainer.profiles import Profile, get_profile
 from trainer.registry import aliases, signing, store
-from trainer.settings import SELECT_FROM, SELECT_STARTS
+from trainer.settings import SELECT_FROM, SELECT_STARTS, region_draws_fit
 from trainer.twin_select import SCRATCH_POLICY, TwinScorer, candidate_profile, select_candidates
 
 log = logging.getLogger("m2r.trainer.jobs")
@@ -209,11 +209,7 @@ def run_training(request: TrainRequest) -> TrainOutcome:
         raise ConfigError(f"select_from {request.select_from!r}: one of {', '.join(SELECT_FROM)}")
     if request.select_starts not in SELECT_STARTS:
         raise ConfigError(f"select_starts {request.select_starts!r}: one of {', '.join(SELECT_STARTS)}")
-    if (
-        request.candidates > 1
-        and request.select_starts == "region"
-        and (request.select_from != "start" or request.subtasks[0] != SUBTASKS[0])
-    ):
+    if not region_draws_fit(request.candidates, request.select_starts, request.select_from, request.subtasks):
         raise ConfigError(
             "candidates chosen on region draws run from the task's start, behind the kept sets "
             f"(--select-from start, with {SUBTASKS[0]} trained too): a draw has no demonstration to hand over"

@@ -18,6 +18,14 @@ SELECT_FROM = ("start", "handover")
 SELECT_STARTS = ("episodes", "region")
 
 
+def region_draws_fit(candidates: int, select_starts: str, select_from: str, subtasks) -> bool:
+    """Whether candidates can be chosen where `select_starts` says: a region draw has no demonstration to
+    hand over from, so its trials run from the task's start behind the kept sets (`select_from` "start",
+    the task's first subtask trained too)."""
+    needs_start = candidates > 1 and select_starts == "region"
+    return not needs_start or (select_from == "start" and tuple(subtasks)[:1] == ALL_SUBTASKS[:1])
+
+
 @dataclass
 class TrainerSettings:
     # Registry policy the versions belong to (M2R_HOME/models/<policy>/).
@@ -86,11 +94,7 @@ class TrainerSettings:
             raise ConfigError(
                 f"trainer.keep_best = {self.keep_best}: at most trainer.candidates ({self.candidates})"
             )
-        if (
-            self.candidates > 1
-            and self.select_starts == "region"
-            and (self.select_from != "start" or self.subtasks[0] != ALL_SUBTASKS[0])
-        ):
+        if not region_draws_fit(self.candidates, self.select_starts, self.select_from, self.subtasks):
             raise ConfigError(
                 'trainer.select_starts = "region": needs select_from = "start" and '
                 f"{ALL_SUBTASKS[0]} first in trainer.subtasks (a draw has no demonstration to hand over)"
