@@ -161,20 +161,14 @@ def load_parent(home: Path, policy: str, name: str, profile: Profile, specs: lis
 def run_key(request: TrainRequest, corpus: Corpus, parent: Parent | None) -> str:
     """A digest of everything that decides the trained weights: request, data, labels, parent."""
     h = hashlib.sha256()
-    # the choice among trained candidates (select_trials, keep_best, select_from) does not change them: a
-    # run kept with --keep-checkpoints can be chosen from again without training
-    unused = (
-        "home",
-        "progress",
-        "keep_checkpoints",
-        "select_trials",
-        "keep_best",
-        "select_from",
-        "select_starts",
-    )
-    fields = {k: v for k, v in asdict(request).items() if k not in (*unused, "select_split")}
+    # the choice among trained candidates (select_trials, keep_best, select_from, select_starts) does not
+    # change them: a run kept with --keep-checkpoints can be chosen from again without training;
+    # select_split counts through the episodes it holds out (none: the key it had before there was one)
+    unused = ("home", "progress", "keep_checkpoints", "select_trials", "keep_best", "select_from")
+    unused += ("select_starts", "select_split")
+    fields = {k: v for k, v in asdict(request).items() if k not in unused}
     fields["episodes"] = sorted(corpus.episodes)
-    if corpus.select_uids:  # what select_split changes: the training split
+    if corpus.select_uids:
         fields["held_out"] = sorted(corpus.select_uids)
     fields["shards"] = sorted(r.sha256 for r in corpus.episodes.values())
     fields["parent"] = parent.version if parent else ""

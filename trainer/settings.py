@@ -59,8 +59,9 @@ class TrainerSettings:
     serve: bool = True
     # A pass that trains from scratch (the first version, or every one with init = "scratch") trains the
     # networks of `candidates_for` (empty: every subtask) this many times from different seeds and keeps,
-    # per subtask, the set with the most successes in the twin from `select_trials` held-out episodes
-    # (`m2r train --candidates`, trainer.twin_select). Fine-tuning passes train one set.
+    # per subtask, the set with the most successes in the twin from `select_trials` starts (training
+    # episodes, held-out ones or region draws: below; `m2r train --candidates`, trainer.twin_select).
+    # Fine-tuning passes train one set.
     candidates: int = field(default=1, metadata=limits(min=1, max=64))
     candidates_for: list[str] = field(default_factory=list)
     select_trials: int = field(default=20, metadata=limits(min=1, max=100_000))

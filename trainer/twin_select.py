@@ -195,14 +195,20 @@ class TwinScorer:
             )
         self.bottle = Counter(r.bottle.upper() for r in records).most_common(1)[0][0]
         records = [r for r in records if r.bottle.upper() == self.bottle]
+        from services.robot.evaluate import TrialStart, region_starts
+
         if self.source == "region":
-            self.episodes = [(REGION_SEED_BASE + seed * 100_000 + i, "") for i in range(trials)]
+            self.starts = region_starts(trials, seed, REGION_SEED_BASE)
         else:
+            self.starts = []
             rng = np.random.default_rng([seed, 17])
             picks: list[int] = []
             while len(picks) < trials:
                 picks.extend(int(i) for i in rng.permutation(len(records)))
-            self.episodes = [(int(records[i].seed), records[i].episode_uid) for i in picks[:trials]]
+            for i in picks[:trials]:
+                s, uid = int(records[i].seed), records[i].episode_uid
+                repeat = sum(t.seed == s for t in self.starts)
+                self.starts.append(TrialStart(s, self.source, uid, repeat=repeat))
         self.corpus, self.scratch, self.seed, self.progress = corpus, Path(scratch), seed, progress
 
     def __call__(self, one: TrainedPolicy, subtask: str) -> int:
@@ -233,11 +239,8 @@ class TwinScorer:
             until=subtask,
             handoff=held[0],
         )
-        starts = []
-        for seed, uid in self.episodes:
-            starts.append(E.TrialStart(seed, self.source, uid, repeat=sum(s.seed == seed for s in starts)))
         with tqdm(
-            total=len(starts), desc=f"{subtask} {mv.version} in the twin", disable=not self.progress
+            total=len(self.starts), desc=f"{subtask} {mv.version} in the twin", disable=not self.progress
         ) as bar:
-            evaluation = E.evaluate(loaded, config, starts, progress=lambda _t: bar.update())
+            evaluation = E.evaluate(loaded, config, self.starts, progress=lambda _t: bar.update())
         return sum(t.handed_over and t.cumulative.get(subtask, False) for t in evaluation.trials)

@@ -121,6 +121,11 @@ def validation_starts(model_version, home: Path, bottle: str) -> list[TrialStart
     ]
 
 
+def region_starts(trials: int, seed: int, base: int = EVAL_SEED_BASE) -> list[TrialStart]:
+    """`trials` seeded draws from the bottle region: base + seed·100000 + i (other bases, other draws)."""
+    return [TrialStart(base + seed * 100_000 + i, "region") for i in range(trials)]
+
+
 def trial_starts(
     model_version, home: Path, bottle: str, trials: int, seed: int, *, source: str = "validation"
 ) -> list[TrialStart]:
@@ -131,7 +136,7 @@ def trial_starts(
     use_validation = source == "validation" and model_version is not None
     starts = validation_starts(model_version, home, bottle) if use_validation else []
     if not starts:
-        return [TrialStart(EVAL_SEED_BASE + seed * 100_000 + i, "region") for i in range(trials)]
+        return region_starts(trials, seed)
     rng = np.random.default_rng([seed, 6])
     picks: list[int] = []
     while len(picks) < trials:  # every start once (in a seeded order) before any is used again
