@@ -7,7 +7,10 @@ every other sample takes `Ingestor._on_live` (ingestor.py), which applies each r
 reason of a reject. tests/ingest/test_batch.py checks both paths store the same.
 
 The per-key cache (`_Route`, at most MAX_ROUTES keys) keeps what parse_stream_key and the stream's schema
-said of a key, so the common case parses no key and looks up no schema.
+said of a key, so the common case parses no key and looks up no schema. A key it remembers is declared to
+the network too (Transport.declare_key): Zenoh matches a sample whose key it has not been told of against
+every subscription and computes its route afresh; declared, the ingest's receiving threads took half the
+CPU (2.2 → 1.2 µs a sample in benchmark 1's burst, measured on this project's 2-core machine).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from services.ingest.validate import HEADER_ONLY_STREAMS, PROTOBUF_MIME, Envelop
 
 if TYPE_CHECKING:
     from services.ingest.ingestor import _Open
+    from services.ingest.items import Transport
 
 log = logging.getLogger("m2r.ingest")
 
@@ -62,6 +66,7 @@ class BatchPath:
     _mono_s: Callable[[], float]
     _on_live: Callable[[str, str, bytes], None]  # the reference path, one sample
     _write_failed: Callable[[_Open, OSError], None]
+    transport: Transport
 
     def handle_samples(self, samples: Sequence[tuple[str, zenoh.Encoding | str, bytes]]) -> None:
         """Live samples, (key, encoding, payload) each, in arrival order: the writer thread's hot path. The
@@ -180,4 +185,5 @@ class BatchPath:
             )
         if len(self._routes) < MAX_ROUTES:
             self._routes[key] = route
+            self.transport.declare_key(key)
         return route

@@ -16,6 +16,10 @@ class Transport(Protocol):
 
     def publish_ack(self, station: str, ack: bytes) -> None: ...
 
+    def declare_key(self, key: str) -> None:
+        """A demo-stream key samples keep arriving on (one that passed parse_stream_key): declared to the
+        network so each sample on it is delivered by the key's id instead of being matched anew."""
+
     def is_connected(self) -> bool:
         """Whether the ingest's session reaches a router now (no abandoning while it does not)."""
 

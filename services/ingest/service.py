@@ -70,6 +70,7 @@ class ZenohTransport:
         self._timeout_s = timeout_s
         self._ack_encoding = _PROTOBUF.with_schema(wire.schema_name(delivery_pb2.Ack))
         self._request_encoding = _PROTOBUF.with_schema(wire.schema_name(delivery_pb2.ResendRequest))
+        self.declared: dict[str, zenoh.KeyExpr] = {}  # at most batch.MAX_ROUTES (the caller's bound)
 
     def request_resend(
         self, station: str, episode_uid: str, stream: str, request: bytes, query_id: int
@@ -112,6 +113,14 @@ class ZenohTransport:
             )
         except zenoh.ZError as e:  # the master re-puts its end until it hears the Ack: it is sent again
             log.error("cannot publish the Ack for %s: %s", station, e)
+
+    def declare_key(self, key: str) -> None:
+        # Declared, a key is routed once: its samples then arrive under its id and reach the subscriber
+        # along a cached route. A failure costs speed only, so it is logged, not raised.
+        try:
+            self.declared[key] = self._session.declare_keyexpr(key)
+        except zenoh.ZError as e:
+            log.warning("cannot declare the key %s to Zenoh (its samples are routed one by one): %s", key, e)
 
     def is_connected(self) -> bool:
         info = self._session.info

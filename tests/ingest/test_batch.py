@@ -126,6 +126,10 @@ def test_bad_samples_in_a_batch_are_counted_by_reason_and_the_rest_is_stored(
         "seq_backwards": 1,
     }  # fmt: skip
     assert snap.stations["st-2"].rejected == {"header_mismatch": 1}  # named by its key
+    # every key of a configured station's stream declared once, in arrival order; no other key
+    configured = {*(key("st-1", s) for s in [*SMALL, "events"]), key("st-2", "joints")}
+    assert net.declared == [k for k in dict.fromkeys(k for k, *_ in [*batch, end]) if k in configured]
+    assert set(net.declared) == configured
     assert not net.acks  # joints seq 2 is missing: asked from the spool
     ingestor.tick()
     [(_, quid, stream, request, query_id)] = net.queries
@@ -238,6 +242,11 @@ def test_the_service_drains_a_burst_in_batches_with_bad_samples_inside(router, h
         assert master.wait_acked([episode.uid], timeout_s=30)
         record = wait_committed(home, [episode.uid])[episode.uid]
         assert wait_until(lambda: ingest.counters.snapshot().rejected["undecodable"] == 6)
+        declared = dict(ingest._ingestor.transport.declared)
+    # the station's keys were declared to Zenoh (routed by id from then on) and the samples kept coming
+    assert {k: str(v) for k, v in declared.items()} == {
+        key("station-1", s): key("station-1", s) for s in ("joints", "wrench", "gaze", "stereo", "events")
+    }
     assert record.status == "committed" and record.lost == 0 and record.duplicates_dropped == 0
     assert record.messages == len(episode.order) + 1
     assert ingest.batches >= 1 and 1 < ingest.batch_max_samples <= BATCH_MAX_SAMPLES

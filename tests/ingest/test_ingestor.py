@@ -28,6 +28,7 @@ class FakeNetwork:
         self.connected = True
         self.acks: list[delivery_pb2.Ack] = []
         self.queries: list[tuple[str, str, str, delivery_pb2.ResendRequest, int]] = []
+        self.declared: list[str] = []
 
     def request_resend(self, station: str, uid: str, stream: str, request: bytes, query_id: int) -> None:
         self.queries.append(
@@ -36,6 +37,9 @@ class FakeNetwork:
 
     def publish_ack(self, station: str, ack: bytes) -> None:
         self.acks.append(wire.decode(delivery_pb2.Ack, ack))
+
+    def declare_key(self, key: str) -> None:
+        self.declared.append(key)
 
     def is_connected(self) -> bool:
         return self.connected

@@ -26,6 +26,9 @@ class NoNetwork:
     def publish_ack(self, *_args) -> None:
         pass
 
+    def declare_key(self, _key: str) -> None:
+        pass
+
     def is_connected(self) -> bool:
         return True
 
