@@ -26,6 +26,27 @@ class StreamRates:
 
 
 @dataclass
+class SimRigSettings:
+    """The simulated rig's scripted demonstrator (`[master.sim]`; services.sim.demonstrator.DemoConfig)."""
+
+    # GraspBottle: how far short of the bottle's axis the right tip stops along its approach, [low, high]
+    # m, drawn per episode; [0, 0]: on the axis every time. See DemoConfig.bottle_grasp_short_m.
+    bottle_grasp_short_m: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        from services.sim.bottles import grasp_short_problem  # no simulator in it: no MuJoCo loaded
+
+        problem = grasp_short_problem(self.bottle_grasp_short_m)
+        if problem:
+            raise ConfigError(f"master.sim.{problem}")
+
+    def demo_config(self):  # -> DemoConfig; imported here, so only a simulated station loads MuJoCo
+        from services.sim.demonstrator import DemoConfig
+
+        return DemoConfig(bottle_grasp_short_m=tuple(self.bottle_grasp_short_m))
+
+
+@dataclass
 class MasterSettings:
     station: str = "station-1"
     rig: Literal["sim", "replay", "hardware"] = "sim"
@@ -40,6 +61,8 @@ class MasterSettings:
     pace: float = field(default=1.0, metadata=limits(min=0.0, max=100.0))
     # The hardware rig's devices (`[master.hardware]`, services/master/rigs/hardware/settings.py).
     hardware: HardwareSettings = field(default_factory=HardwareSettings)
+    # The simulated rig's demonstrator (`[master.sim]`).
+    sim: SimRigSettings = field(default_factory=SimRigSettings)
 
     def __post_init__(self) -> None:
         # The station is a key chunk and the name of its spool directory: ".." would be M2R_HOME itself.

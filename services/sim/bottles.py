@@ -19,6 +19,22 @@ BOTTLE_NAMES = ("A", "B", "C")
 CONAFFINITY_OBJECT = 2
 
 
+# How far short of a bottle's axis the demonstrator's right tip may stop (DemoConfig.bottle_grasp_short_m):
+# the narrowest bottle is 29 mm from its axis to its side, and further short the fingers would miss it.
+MAX_GRASP_SHORT_M = 0.025
+
+
+def grasp_short_problem(short_m) -> str | None:
+    """What is wrong with a [low, high] range for DemoConfig.bottle_grasp_short_m, or None."""
+    values = list(short_m)
+    if len(values) != 2 or not 0.0 <= values[0] <= values[1] <= MAX_GRASP_SHORT_M:
+        return (
+            f"bottle_grasp_short_m = {values}: expected [low, high] with 0 <= low <= high <= "
+            f"{MAX_GRASP_SHORT_M} m"
+        )
+    return None
+
+
 @dataclass(frozen=True)
 class BottleSpec:
     name: str

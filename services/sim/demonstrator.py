@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.kinematics.tool import GRIPPER_OPEN_MAX_M
+from services.sim.bottles import grasp_short_problem
 from services.sim.motion import frame, interpolate, min_jerk, rotate_about_axis
 from services.sim.world import SimWorld
 
@@ -52,6 +53,11 @@ class DemoConfig:
     cap_open_wide: bool = True
     bottle_approach_deg: float = 35.0  # right hand's approach azimuth (world), ± jitter below
     bottle_approach_jitter_deg: float = 8.0
+    # GraspBottle: the right tip stops this far short of the bottle's axis, along the approach, drawn
+    # uniformly per episode (m; (0, 0): on the axis every time, the default). A robot that grasps short
+    # meets GraspCap with its right hand off the axis, where demonstrations that always reach it have
+    # taught the gaze MDN to look above the hand (docs/evaluation.md, "Where GraspCap's gaze looks").
+    bottle_grasp_short_m: tuple[float, float] = (0.0, 0.0)
     bottle_squeeze_n: float = 20.0
     cap_squeeze_n: float = 8.0  # light starting squeeze on the cap
     adapt_gain_n_per_nm: float = 45.0  # extra squeeze per N·m felt about the tool axis
@@ -62,6 +68,11 @@ class DemoConfig:
     max_strokes: int = 6
     open_margin_deg: float = 10.0  # keeps turning until it sees the cap this far past 90°
     cap_angle_noise_deg: float = 2.0
+
+    def __post_init__(self) -> None:
+        problem = grasp_short_problem(self.bottle_grasp_short_m)
+        if problem:
+            raise ValueError(problem)
 
 
 # Home tip poses (world): the left hand above the table pointing down, the right hand at its side.
@@ -219,6 +230,9 @@ class Demonstrator:
         point[2] += self.rng.uniform(-0.01, 0.01)
         self.cmd.gaze_target_m = point.copy()
         a = self._bottle_approach_dir()
+        short_lo, short_hi = cfg.bottle_grasp_short_m
+        if short_hi > 0.0:  # drawn only when asked, so the default's episodes stay as they were
+            point -= a * self.rng.uniform(short_lo, short_hi)
         grasp = frame(point, (0, 0, -1), a)
         pre = grasp.copy()
         pre[:3, 3] -= 0.07 * a  # far enough back that the open fingers clear the bottle sideways

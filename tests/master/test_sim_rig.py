@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
 from m2r.v1 import events_pb2, joints_pb2, wrench_pb2
+from services.common.config import from_mapping
+from services.common.errors import ConfigError
 from services.master.rig import StereoCapture
+from services.master.rigs import make_rig
 from services.master.rigs.sim import SimRig
+from services.master.settings import MasterSettings
+from services.sim.demonstrator import DemoConfig
 
 
 @pytest.fixture(scope="module")
@@ -58,3 +65,13 @@ def test_the_pedal_marks_the_three_subtasks_in_order(episode_samples) -> None:
     boundaries = [s.data.subtask.subtask for s in samples if s.stream == "events"]
     S = events_pb2.Subtask
     assert boundaries == [S.SUBTASK_GRASP_BOTTLE, S.SUBTASK_GRASP_CAP, S.SUBTASK_ROTATE]
+
+
+def test_the_sim_section_reaches_the_demonstrator_and_a_bad_range_is_refused_by_name() -> None:
+    flags = argparse.Namespace(bottle="A", seed=3, shard=[])
+    settings = from_mapping(MasterSettings, {"sim": {"bottle_grasp_short_m": [0.005, 0.02]}}, "master")
+    assert make_rig(settings, flags).demo.bottle_grasp_short_m == (0.005, 0.02)
+    assert make_rig(MasterSettings(), flags).demo == DemoConfig()  # on the bottle's axis
+    for bad in ([0.02, 0.01], [-0.001, 0.01], [0.0, 0.03], [0.01]):
+        with pytest.raises(ConfigError, match=r"master\.sim\.bottle_grasp_short_m"):
+            from_mapping(MasterSettings, {"sim": {"bottle_grasp_short_m": bad}}, "master")

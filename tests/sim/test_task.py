@@ -224,3 +224,36 @@ def test_with_a_wide_open_hand_the_fingers_come_down_on_the_cap_fully_open_and_s
     )
     assert outcome.cumulative()["Rotate"], outcome.reason
     assert narrow and max(narrow) < 60.0  # the cap's width (30 mm) plus the clearance and 1 cm
+
+
+def _right_tip_off_axis_mm(config: DemoConfig, seed: int) -> tuple[float, dict]:
+    """How far the right tip is from the bottle's axis (mm, across it) when GraspBottle ends, and the
+    episode's outcome."""
+    from services.sim.samples import PedalEvent, TruthSample
+
+    off, outcome, truth = None, None, None
+    with SimRig(RigConfig(render=False, demo=config)) as rig:
+        w = rig.world
+        for sample in rig.episode(seed):
+            if isinstance(sample, TruthSample):
+                truth = sample
+            elif isinstance(sample, PedalEvent) and (sample.subtask, sample.kind) == ("GraspBottle", "end"):
+                bottle_from_world = np.linalg.inv(w.world_from_bottle())
+                tip = bottle_from_world @ truth.world_from_tip_mocap["right"]
+                off = 1e3 * float(np.hypot(*tip[:2, 3]))
+            elif isinstance(sample, EpisodeEnd):
+                outcome = sample.outcome
+    return off, outcome
+
+
+def test_a_demonstrator_that_stops_short_of_the_bottle_s_axis_grasps_it_there_and_finishes_the_task() -> None:
+    """bottle_grasp_short_m puts the right hand off the bottle's axis by what it asks, as a robot that
+    grasps short holds it, and the demonstration still succeeds."""
+    on_axis, outcome = _right_tip_off_axis_mm(DemoConfig(), SEED_DRIFT)
+    assert outcome.cumulative()["Rotate"], outcome.reason
+    short, outcome = _right_tip_off_axis_mm(DemoConfig(bottle_grasp_short_m=(0.02, 0.02)), SEED_DRIFT)
+    assert outcome.cumulative()["Rotate"], outcome.reason
+    assert on_axis < 6.0
+    assert 18.0 < short < 24.0, short
+    with pytest.raises(ValueError, match="bottle_grasp_short_m"):
+        DemoConfig(bottle_grasp_short_m=(0.0, 0.05))

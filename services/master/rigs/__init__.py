@@ -17,7 +17,9 @@ def make_rig(settings: MasterSettings, args: argparse.Namespace) -> Rig:
     if settings.rig == "sim":
         from services.master.rigs.sim import SimRig
 
-        return SimRig(bottle=args.bottle, first_seed=args.seed, rates=settings.rates_hz)
+        return SimRig(
+            bottle=args.bottle, first_seed=args.seed, rates=settings.rates_hz, demo=settings.sim.demo_config()
+        )
     if settings.rig == "replay":
         from services.master.rigs.replay import ReplayRig
 

@@ -102,10 +102,13 @@ class SimRig:
 
     name = "sim"
 
-    def __init__(self, bottle: str = "A", first_seed: int = 0, rates: StreamRates | None = None) -> None:
+    def __init__(
+        self, bottle: str = "A", first_seed: int = 0, rates: StreamRates | None = None, demo=None
+    ) -> None:
         self.bottle = bottle
         self.first_seed = first_seed
         self.rates = rates or StreamRates()
+        self.demo = demo  # a services.sim.demonstrator.DemoConfig, or None: its defaults
         self._rig = None
 
     @property
@@ -117,9 +120,9 @@ class SimRig:
         from services.sim.rig import SimRig as World
 
         r = self.rates
-        config = RigConfig(
-            bottle=self.bottle, encoder_hz=r.joints, ft_hz=r.wrench, gaze_hz=r.gaze, stereo_hz=r.stereo
-        )
+        demo = {} if self.demo is None else {"demo": self.demo}
+        rates = {"encoder_hz": r.joints, "ft_hz": r.wrench, "gaze_hz": r.gaze, "stereo_hz": r.stereo}
+        config = RigConfig(bottle=self.bottle, **rates, **demo)
         self._rig = World(config)
 
     def episodes(self) -> Iterator[SimEpisode]:
