@@ -20,7 +20,8 @@ fitted to. The subtasks are chosen in the task's order, and a candidate runs fro
 behind the sets already kept for the subtasks before it (`chain`, the default), so it is judged from the
 hand-overs the robot's own earlier networks leave it; where those were not trained in this run (`m2r
 train --subtask GraspCap`), or with `chain` off, it runs from the demonstration's hand-over. Per subtask
-the candidate with the most successes (cumulative, up to its subtask) is kept (the lowest seed on a tie)
+the candidate with the most successes (cumulative, up to its subtask; a GraspBottle success counts with
+the right hand on the bottle's axis, GRASP_AXIS_LIMIT_M) is kept (the lowest seed on a tie)
 and written as the version's one set of that subtask; the metrics record every candidate's count
 ("<subtask>.select/successes_<m>").
 
@@ -57,6 +58,11 @@ from trainer.profiles import Profile
 log = logging.getLogger("m2r.trainer.twin_select")
 
 SCRATCH_POLICY = "candidates"
+# A GraspBottle candidate's trial counts only with the right tip this close to the bottle's axis: every
+# demonstration grasps on it (1 mm), GraspCap's gaze MDN looks just above the right hand, and after the
+# robot's own GraspBottle the cap was grasped in 30 of 36 trials with the hand within 17 mm of the axis,
+# 2 of 14 beyond (docs/evaluation.md, "Where GraspCap's gaze looks").
+GRASP_AXIS_LIMIT_M = 0.015
 # The seeds of the region draws candidates are chosen on (`--select-starts region`): above those of `m2r
 # eval --starts region` (services.robot.evaluate.EVAL_SEED_BASE, 2⁴⁰) and of the recorded episodes
 REGION_SEED_BASE = 1 << 41
@@ -243,4 +249,16 @@ class TwinScorer:
             total=len(self.starts), desc=f"{subtask} {mv.version} in the twin", disable=not self.progress
         ) as bar:
             evaluation = E.evaluate(loaded, config, self.starts, progress=lambda _t: bar.update())
-        return sum(t.handed_over and t.cumulative.get(subtask, False) for t in evaluation.trials)
+        return sum(counts_for_choice(t, subtask) for t in evaluation.trials)
+
+
+def counts_for_choice(trial, subtask: str) -> bool:
+    """Whether a scorer's trial (services.robot.evaluate.TrialResult) counts for its candidate: handed
+    over, succeeded up to `subtask`, and for GraspBottle with the right hand within GRASP_AXIS_LIMIT_M of
+    the bottle's axis (a grasp GraspCap can follow)."""
+    if not (trial.handed_over and trial.cumulative.get(subtask, False)):
+        return False
+    if subtask != "GraspBottle":
+        return True
+    off = trial.grasp_off_axis_mm
+    return off is not None and off <= 1e3 * GRASP_AXIS_LIMIT_M

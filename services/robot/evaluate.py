@@ -197,6 +197,7 @@ class TrialResult:
     physics_warnings: dict[str, int] = field(default_factory=dict)  # MuJoCo's, non-zero counters only
     grip_held_steps: int = 0  # steps whose arm held still as it gripped (services.robot.transitions)
     deadband_steps: int = 0  # steps whose small closing was not sent (services.robot.transitions)
+    grasp_off_axis_mm: float | None = None  # the right tip from the bottle's axis as GraspBottle ended
 
 
 @dataclass
@@ -304,6 +305,7 @@ def run_trial(
         physics_warnings=warnings,
         grip_held_steps=result.grip_held_steps,
         deadband_steps=result.deadband_steps,
+        grasp_off_axis_mm=None if o.grasp_off_axis_m is None else round(1e3 * o.grasp_off_axis_m, 1),
     ), result
 
 

@@ -39,6 +39,9 @@ class TaskOutcome:
     slip_rad: float = 0.0
     max_tilt_rad: float = 0.0
     cap_angle_rad: float = 0.0
+    # the right tip's distance from the bottle's axis when GraspBottle was judged (None before): every
+    # demonstration grasps on the axis, and a hand off it misleads GraspCap's gaze (docs/evaluation.md)
+    grasp_off_axis_m: float | None = None
 
     def cumulative(self) -> dict[str, bool]:
         out, ok = {}, True
@@ -82,6 +85,11 @@ class TaskMonitor:
             o.slip_rad += abs(d_tip - (now[1] - self._last[1]))
         self._last = now
 
+    def _off_axis_m(self, arm: str) -> float:
+        """The arm's tip's distance from the bottle's axis, across it (m)."""
+        tip = np.linalg.inv(self.world.world_from_bottle()) @ self.world.world_from_tip(arm)
+        return float(math.hypot(tip[0, 3], tip[1, 3]))
+
     def _bottle_held(self) -> tuple[bool, str]:
         w = self.world
         if not all(w.pad_contacts("right", w.bottle_geoms)):
@@ -112,6 +120,7 @@ class TaskMonitor:
         o, lim = self.outcome, self.limits
         if subtask == "GraspBottle":
             ok, why = self._bottle_held()
+            o.grasp_off_axis_m = self._off_axis_m("right")
         elif subtask == "GraspCap":
             ok, why = self._cap_grasped()
         elif subtask == "Rotate":

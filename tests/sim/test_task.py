@@ -255,5 +255,6 @@ def test_a_demonstrator_that_stops_short_of_the_bottle_s_axis_grasps_it_there_an
     assert outcome.cumulative()["Rotate"], outcome.reason
     assert on_axis < 6.0
     assert 18.0 < short < 24.0, short
+    assert outcome.grasp_off_axis_m == pytest.approx(short / 1e3, abs=0.0015)  # what the detector keeps
     with pytest.raises(ValueError, match="bottle_grasp_short_m"):
         DemoConfig(bottle_grasp_short_m=(0.0, 0.05))

@@ -18,7 +18,13 @@ from trainer.pipeline import publish_policy, train_policy
 from trainer.policy import Policy
 from trainer.profiles import get_profile
 from trainer.registry import signing, store
-from trainer.twin_select import REGION_SEED_BASE, candidate_profile, select_candidates
+from trainer.twin_select import (
+    GRASP_AXIS_LIMIT_M,
+    REGION_SEED_BASE,
+    candidate_profile,
+    counts_for_choice,
+    select_candidates,
+)
 
 
 @pytest.fixture(scope="module")
@@ -331,3 +337,23 @@ def test_region_draws_are_refused_where_a_candidate_would_start_from_a_hand_over
             run_training(request)
     with pytest.raises(ConfigError, match="select_starts 'fresh': one of episodes, region"):
         run_training(replace(base, select_starts="fresh"))
+
+
+def test_a_graspbottle_success_counts_for_the_choice_only_with_the_hand_on_the_bottle_s_axis() -> None:
+    from services.robot.evaluate import SUBTASKS, TrialResult
+
+    def trial(off_mm, ok=True, handed_over=True) -> TrialResult:
+        return TrialResult(
+            0, 1, "training", "", dict.fromkeys(SUBTASKS, ok), dict.fromkeys(SUBTASKS, ok),
+            dict.fromkeys(SUBTASKS, "ok"), "", "done", 10, [], 0.0, 0.0, {},
+            handed_over=handed_over, grasp_off_axis_mm=off_mm,
+        )  # fmt: skip
+
+    limit_mm = 1e3 * GRASP_AXIS_LIMIT_M
+    assert counts_for_choice(trial(1.0), "GraspBottle")
+    assert counts_for_choice(trial(limit_mm), "GraspBottle")
+    assert not counts_for_choice(trial(limit_mm + 0.1), "GraspBottle")  # held, but beside the axis
+    assert not counts_for_choice(trial(None), "GraspBottle")  # never judged
+    assert not counts_for_choice(trial(1.0, ok=False), "GraspBottle")
+    assert not counts_for_choice(trial(1.0, handed_over=False), "GraspCap")
+    assert counts_for_choice(trial(limit_mm + 10), "GraspCap")  # judged by its own success
