@@ -48,8 +48,6 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 from services.common.errors import ConfigError
 from services.common.task import SUBTASKS
 from trainer.pipeline import TrainedPolicy, publish_policy
@@ -64,8 +62,9 @@ SCRATCH_POLICY = "candidates"
 # 2 of 14 beyond (docs/evaluation.md, "Where GraspCap's gaze looks").
 GRASP_AXIS_LIMIT_M = 0.015
 # The seeds of the region draws candidates are chosen on (`--select-starts region`): above those of `m2r
-# eval --starts region` (services.robot.evaluate.EVAL_SEED_BASE, 2⁴⁰) and of the recorded episodes
+# eval --starts region` (services.robot.starts.EVAL_SEED_BASE, 2⁴⁰) and of the recorded episodes
 REGION_SEED_BASE = 1 << 41
+SELECT_ORDER_KEY = 17  # the second word of the seed of the order training episodes are taken in
 
 # (a policy holding one candidate set for `subtask`, or an ensemble of several, the subtask) → successes
 Scorer = Callable[[TrainedPolicy, str], int]
@@ -201,20 +200,13 @@ class TwinScorer:
             )
         self.bottle = Counter(r.bottle.upper() for r in records).most_common(1)[0][0]
         records = [r for r in records if r.bottle.upper() == self.bottle]
-        from services.robot.evaluate import TrialStart, region_starts
+        from services.robot.starts import TrialStart, cycled, region_starts
 
         if self.source == "region":
             self.starts = region_starts(trials, seed, REGION_SEED_BASE)
         else:
-            self.starts = []
-            rng = np.random.default_rng([seed, 17])
-            picks: list[int] = []
-            while len(picks) < trials:
-                picks.extend(int(i) for i in rng.permutation(len(records)))
-            for i in picks[:trials]:
-                s, uid = int(records[i].seed), records[i].episode_uid
-                repeat = sum(t.seed == s for t in self.starts)
-                self.starts.append(TrialStart(s, self.source, uid, repeat=repeat))
+            episodes = [TrialStart(int(r.seed), self.source, r.episode_uid) for r in records]
+            self.starts = cycled(episodes, trials, seed, SELECT_ORDER_KEY)
         self.corpus, self.scratch, self.seed, self.progress = corpus, Path(scratch), seed, progress
 
     def __call__(self, one: TrainedPolicy, subtask: str) -> int:

@@ -8,8 +8,9 @@ import sys
 
 import numpy as np
 
-from services.robot.evaluate import SUBTASKS, EvalConfig, TrialStart, run_trial
+from services.robot.evaluate import SUBTASKS, EvalConfig, run_trial
 from services.robot.runtime import LoadedPolicy, PolicyRuntime
+from services.robot.starts import TrialStart
 from trainer.policy import Action
 
 ORACLE = "oracle"  # the route its actions report

@@ -141,6 +141,7 @@ def _run(args: argparse.Namespace) -> int:
     from services.robot import evaluate as E
     from services.robot.runtime import LoadedPolicy
     from services.robot.settings import RobotSettings
+    from services.robot.starts import trial_starts
 
     set_torch_threads(args.threads)
     settings = load_service_config(args.config, "robot", RobotSettings).service
@@ -167,7 +168,7 @@ def _run(args: argparse.Namespace) -> int:
         handoff=args.handoff,
         gaze=args.gaze,
     )
-    starts = E.trial_starts(mv, home, args.bottle, args.trials, args.seed, source=args.starts)
+    starts = trial_starts(mv, home, args.bottle, args.trials, args.seed, source=args.starts)
     with tqdm(total=len(starts), desc=f"eval {version} bottle {args.bottle}", file=sys.stderr) as bar:
         evaluation = E.evaluate(loaded, config, starts, progress=lambda _t: bar.update())
     if args.ceiling:

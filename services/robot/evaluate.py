@@ -1,19 +1,11 @@
 """Evaluation in the twin, scored as the paper scores its robot (Sec. "Test setup", Table III, Fig. 8).
 
-    starts = trial_starts(loaded, home, bottle="A", trials=50, seed=0)
+    starts = trial_starts(loaded, home, bottle="A", trials=50, seed=0)  # services.robot.starts
     evaluation = evaluate(loaded, EvalConfig(bottle="A"), starts)
     evaluation.result          # m2r.v1.EvaluationResult;  to_json() / to_markdown()
 
-Initial poses as in the paper ("reproduced from the initial positions recorded in the randomly sampled
-validation set"): the version's config.json lists its validation episodes (the trainer's seeded 90/10
-split, trainer.dataset.build.split_episodes; for a version without that list, the split is recomputed at
-seed 0 from the episodes its provenance names);
-the catalog (M2R_HOME/catalog.sqlite) gives their bottle and simulator seed, and a trial with that seed
-starts exactly as that demonstration did (bottle pose, cap torque, home poses: services.sim.rig). Trials
-take those episodes in an order seeded by S, each once before any is used again.
-With no such episodes (no catalog, or a version not trained from the catalog), trial i uses the seed
-EVAL_SEED_BASE + S·100000 + i, whose pose is a uniform draw from the documented region (services/sim/
-layout.py BottleRegion) and which no simulated station ever records.
+Initial poses as in the paper, from the version's validation episodes, else seeded draws from the bottle
+region (services/robot/starts.py).
 
 Each trial: the twin from that start, the runtime (services.robot.runtime) at 10 Hz until the subtask rule
 (services.robot.transitions) says done or a budget runs out; the sim's detectors (services.sim.detectors)
@@ -42,11 +34,11 @@ import numpy as np
 
 from m2r.v1 import robot_pb2
 from services.robot.runtime import EpisodeResult, LoadedPolicy, PolicyRuntime
+from services.robot.starts import TrialStart
 from services.robot.transitions import SUBTASK_ENUM, SUBTASKS, TransitionRule
 
 log = logging.getLogger("m2r.robot.eval")
 
-EVAL_SEED_BASE = 1 << 40
 Z95 = 1.959963984540054
 # The paper's Table III (DA-force, 18 trials each): cumulative success per subtask.
 PAPER_CUMULATIVE = {
@@ -81,67 +73,6 @@ def reason_category(reason: str) -> str:
 
 
 # -- where trials start -------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TrialStart:
-    seed: int
-    # "validation" (a validation episode's start), "region" (a seeded draw), or "selection" / "training"
-    # (an episode of the selection split or of training: trainer.twin_select chooses candidates there)
-    source: str
-    episode_uid: str = ""
-    repeat: int = 0  # how many trials used this start before (TwinRobot.repeat: another arm start, noise)
-
-
-def validation_starts(model_version, home: Path, bottle: str) -> list[TrialStart]:
-    """The starts of the version's validation episodes of `bottle` that carry a simulator seed: those its
-    config.json lists (the split of its own --seed), else the split recomputed at seed 0."""
-    from services.ingest.catalog import Catalog, CatalogError
-    from trainer.dataset.build import split_episodes
-    from trainer.profiles import PROFILES
-
-    uids = [s.episode_uid for s in model_version.provenance.shards]
-    if not uids:
-        return []
-    val = (model_version.config.get("dataset") or {}).get("val_episodes")
-    if val is None:  # a version written without its dataset description
-        profile = PROFILES.get(model_version.provenance.profile)
-        val_fraction = profile.val_fraction if profile is not None else 0.1
-        _, val = split_episodes(uids, val_fraction, 0)
-    try:
-        with Catalog.open_readonly(Path(home)) as catalog:
-            records = [catalog.get(uid) for uid in val]
-    except CatalogError as e:
-        log.info("no catalog to take validation starts from (%s)", e)
-        return []
-    return [
-        TrialStart(int(r.seed), "validation", r.episode_uid)
-        for r in records
-        if r is not None and r.seed is not None and r.bottle.upper() == bottle.upper()
-    ]
-
-
-def region_starts(trials: int, seed: int, base: int = EVAL_SEED_BASE) -> list[TrialStart]:
-    """`trials` seeded draws from the bottle region: base + seed·100000 + i (other bases, other draws)."""
-    return [TrialStart(base + seed * 100_000 + i, "region") for i in range(trials)]
-
-
-def trial_starts(
-    model_version, home: Path, bottle: str, trials: int, seed: int, *, source: str = "validation"
-) -> list[TrialStart]:
-    """`trials` starts: the version's validation starts (`source` "validation"; region draws when it has
-    none), or seeded draws from the bottle region ("region": the same for any version at this seed)."""
-    if source not in ("validation", "region"):
-        raise ValueError(f"trial starts come from 'validation' or 'region', not {source!r}")
-    use_validation = source == "validation" and model_version is not None
-    starts = validation_starts(model_version, home, bottle) if use_validation else []
-    if not starts:
-        return region_starts(trials, seed)
-    rng = np.random.default_rng([seed, 6])
-    picks: list[int] = []
-    while len(picks) < trials:  # every start once (in a seeded order) before any is used again
-        picks.extend(int(i) for i in rng.permutation(len(starts)))
-    return [replace(starts[i], repeat=picks[:k].count(i)) for k, i in enumerate(picks[:trials])]
 
 
 # -- running trials -----------------------------------------------------------------------------------

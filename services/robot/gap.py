@@ -181,8 +181,8 @@ def measure_gap(
     period per recorded step, at the rate the version's steps were cut at (its config; else
     `control_hz`)."""
     from services.ingest.catalog import Catalog
-    from services.robot.evaluate import validation_starts
     from services.robot.robot import Command
+    from services.robot.starts import validation_starts
     from services.robot.twin import TwinRobot
     from trainer.dataset.episode import load_episode
     from trainer.dataset.steps import episode_steps

@@ -16,6 +16,7 @@ from m2r.v1 import robot_pb2
 from services.ingest.catalog import Catalog, EpisodeRecord
 from services.robot import ceiling as C
 from services.robot import evaluate as E
+from services.robot.starts import TrialStart, trial_starts
 from tests.conftest import REPO, m2r_command
 from tests.robot.conftest import smoke_version
 from trainer.registry import signing, store
@@ -122,28 +123,28 @@ def test_trials_start_from_the_policys_validation_episodes(home: Path) -> None:
     mv = store.load_version(path, signing.trusted_keys(home / "keys"))
     mv.provenance.shards = [store.ShardRef(uid, "station-a", "ab" * 32) for uid in uids]
     _, val = split_episodes(uids, 0.1, 0)
-    starts = E.trial_starts(mv, home, "A", 6, seed=0)
+    starts = trial_starts(mv, home, "A", 6, seed=0)
     assert {s.source for s in starts} == {"validation"}
     assert {s.episode_uid for s in starts} <= set(val)
     assert all(s.seed == 1000 + uids.index(s.episode_uid) for s in starts)
     assert len({s.episode_uid for s in starts}) == min(6, len(val))  # without replacement while they last
-    assert E.trial_starts(mv, home, "A", 6, seed=0) == starts  # seeded
-    twice = E.trial_starts(mv, home, "A", 2 * len(val), seed=0)
+    assert trial_starts(mv, home, "A", 6, seed=0) == starts  # seeded
+    twice = trial_starts(mv, home, "A", 2 * len(val), seed=0)
     for k, start in enumerate(twice):  # a start used again is that start's next repeat (another trial)
         assert start.repeat == [s.episode_uid for s in twice[:k]].count(start.episode_uid)
     assert sorted(s.repeat for s in twice) == [0] * len(val) + [1] * len(val)
-    assert E.trial_starts(mv, home, "B", 2, seed=0)[0].source == "region"  # no validation episode of B
+    assert trial_starts(mv, home, "B", 2, seed=0)[0].source == "region"  # no validation episode of B
     # --starts region: the same draws whatever the version, to compare versions of different splits
-    region = E.trial_starts(mv, home, "A", 6, seed=0, source="region")
+    region = trial_starts(mv, home, "A", 6, seed=0, source="region")
     assert {s.source for s in region} == {"region"}
-    assert region == E.trial_starts(None, home, "A", 6, seed=0) != E.trial_starts(None, home, "A", 6, seed=1)
+    assert region == trial_starts(None, home, "A", 6, seed=0) != trial_starts(None, home, "A", 6, seed=1)
     with pytest.raises(ValueError, match=r"validation.*region"):
-        E.trial_starts(mv, home, "A", 6, seed=0, source="train")
+        trial_starts(mv, home, "A", 6, seed=0, source="train")
     # a version trained with another --seed lists its own validation episodes: those, not seed 0's
     own = split_episodes(uids, 0.1, 7)[1]
     assert set(own) != set(val)
     mv.config["dataset"] = {"split_seed": 7, "val_episodes": own}
-    assert {s.episode_uid for s in E.trial_starts(mv, home, "A", 20, seed=0)} == set(own)
+    assert {s.episode_uid for s in trial_starts(mv, home, "A", 20, seed=0)} == set(own)
 
 
 def test_the_oracle_repeats_the_last_regrasp_and_stroke_past_the_demonstrated_rotate() -> None:
@@ -187,7 +188,7 @@ def test_the_table_shows_the_ceiling_rows_next_to_the_papers() -> None:
 @pytest.mark.slow
 def test_the_demonstrations_through_this_runtime_grasp_bottle_and_cap() -> None:
     """The subtask rule, the clamps and the twin executing the scripted demonstrator's own trajectories."""
-    starts = E.trial_starts(None, Path("/nonexistent"), "A", 4, 0)
+    starts = trial_starts(None, Path("/nonexistent"), "A", 4, 0)
     done = []
     ceiling = C.demonstrator_ceiling("A", starts, progress=lambda: done.append(1))
     assert len(done) == 4  # one tick a start
@@ -244,7 +245,7 @@ def test_from_rotate_the_demonstration_hands_over_to_the_policy_and_only_rotate_
         return action
 
     monkeypatch.setattr(C.Handoff, "act", act)
-    ev = E.evaluate(loaded_smoke, config, E.trial_starts(None, Path("/nonexistent"), "A", 1, 0))
+    ev = E.evaluate(loaded_smoke, config, trial_starts(None, Path("/nonexistent"), "A", 1, 0))
     assert routes["GraspBottle"] == {C.ORACLE} and routes["GraspCap"] == {C.ORACLE}
     assert C.ORACLE not in routes["Rotate"]  # the learned policy's own routes from the hand-over
     trial = ev.trials[0]
@@ -280,7 +281,7 @@ def test_a_trial_whose_physics_blew_up_says_so(loaded_smoke, monkeypatch, tmp_pa
         begin(self, seed)
         self.world.data.qvel[self.world.model.jnt_dofadr[self.world.model.joint("bottle").id]] = 1e11
 
-    starts = E.trial_starts(None, Path("/nonexistent"), "A", 2, 0)
+    starts = trial_starts(None, Path("/nonexistent"), "A", 2, 0)
     config = E.EvalConfig(until="GraspBottle")
     healthy = E.evaluate(loaded_smoke, config, starts[:1])
     assert healthy.trials[0].physics_warnings == {}
@@ -361,7 +362,7 @@ def test_a_recorded_trial_succeeds_by_the_subtasks_it_scores(monkeypatch: pytest
             finished.append(success)
 
     monkeypatch.setattr(detectors, "TaskMonitor", Monitor)
-    start = E.TrialStart(7, "region")
+    start = TrialStart(7, "region")
     trial, _ = E.run_trial(0, start, _FakeTwin(), _GraspBottleOnly(), Writer(), ("GraspBottle",))
     assert trial.cumulative["GraspBottle"] and not trial.cumulative["GraspCap"] and trial.failure == ""
     assert finished == [True]

@@ -11,6 +11,7 @@ import pytest
 from services.common.errors import ConfigError
 from services.robot import evaluate as E
 from services.robot.oracle_gaze import OracleGaze
+from services.robot.starts import trial_starts
 from services.robot.twin import TwinRobot
 from services.sim.camera import EYES
 from services.sim.render import StereoRenderer
@@ -57,7 +58,7 @@ def test_an_evaluation_with_the_oracle_gaze_says_so(loaded_smoke, monkeypatch: p
     rule = E.TransitionRule()
     rule = dataclasses.replace(rule, budget_s={**rule.budget_s, "GraspBottle": 1.0})
     config = E.EvalConfig(bottle="A", rule=rule, until="GraspBottle", gaze="oracle")
-    ev = E.evaluate(loaded_smoke, config, E.trial_starts(None, Path("/nonexistent"), "A", 1, 0))
+    ev = E.evaluate(loaded_smoke, config, trial_starts(None, Path("/nonexistent"), "A", 1, 0))
     assert given and ev.trials[0].steps >= len(given)  # every learned step had its foveae cut at the oracle
     assert ev.to_dict()["gaze"] == "oracle" and "Oracle gaze:" in ev.to_markdown()
     with pytest.raises(ConfigError, match="gaze 'perfect'"):
