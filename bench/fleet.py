@@ -141,6 +141,7 @@ def run_ingest(
     procs: int = 1,
     probe: bool = False,
     profile: bool = False,
+    native_profile: bool = False,
     tag: str = "m2r",
     ack_timeout_s: float = 120.0,
 ) -> dict:
@@ -156,6 +157,8 @@ def run_ingest(
             argv = [PY, "-m", "bench.ingest_proc", "--endpoint", r.endpoint, "--fleet", FLEET]
             argv += ["--home", str(home), "--out", str(ingest_out)]
             argv += ["--probe"] * probe + ["--profile"] * profile
+            if native_profile:  # perf record of the writer thread (bench/native_profile.py)
+                argv += ["--native-profile", str(work / f"{tag}-writer.perf")]
             ingest = Child(f"{tag}-ingest", argv, logs)
             children.append(ingest)
             ingest.expect("ready", 90)

@@ -13,9 +13,13 @@ Nothing of the ingest is replaced; a few methods are wrapped to observe them:
                (the Zenoh channel in front of it holds at most queue_max_samples) and the inbox's
                queued bytes every 0.1 s
     --profile  cProfile on the writer thread (IngestService._writer), grouped by component
+    --native-profile PERF.DATA
+               `perf record` of the writer thread (bench/native_profile.py): its CPU by shared object,
+               with nothing of Python hooked
 
-Always: CPU time per thread (/proc/self/task/*/stat; Zenoh's Rust threads have names, the Python threads
-— writer, shard I/O, commit — are told apart by their native ids), the ingest's counters, the inbox's
+Always: CPU time, run delay and context switches per thread (/proc/self/task/*/stat, schedstat, status;
+Zenoh's Rust threads have names, the Python threads — writer, shard I/O, commit — are told apart by their
+native ids), the ingest's counters, the inbox's
 backpressure waits, the writer's batch sizes.
 Prints "ready" once subscribed; stops (like SIGINT) on "stop" or EOF on stdin, then writes OUT.json.
 """
@@ -24,17 +28,20 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import cProfile
 import json
 import logging
 import os
 import pstats
+import re
 import sys
 import threading
 import time
 from array import array
 from pathlib import Path
 
+from bench import native_profile
 from bench.common import short_func
 from services.common.config import CommonConfig, ServiceConfig, ZenohSettings
 from services.ingest import commit as commit_module
@@ -55,8 +62,9 @@ SHARD_IO = "shard I/O threads (CRC, zstd, SHA-256, writes)"
 COMMIT = "commit threads (fsync, rename, catalog, Ack)"
 
 
-def thread_cpu() -> list[tuple[int, str, float, float]]:
-    """(tid, name, CPU s, s spent runnable but waiting for a CPU: schedstat's run delay) per thread."""
+def thread_cpu() -> list[tuple[int, str, float, float, int]]:
+    """(tid, name, CPU s, s spent runnable but waiting for a CPU: schedstat's run delay, context switches:
+    voluntary and not) per thread."""
     out = []
     for tid in os.listdir("/proc/self/task"):
         try:
@@ -65,7 +73,10 @@ def thread_cpu() -> list[tuple[int, str, float, float]]:
             stat = Path(f"{base}/stat").read_text()
             fields = stat[stat.rindex(")") + 2 :].split()
             delay_ns = int(Path(f"{base}/schedstat").read_text().split()[1])
-            out.append((int(tid), comm, (int(fields[11]) + int(fields[12])) / CLK_TCK, delay_ns / 1e9))
+            status = Path(f"{base}/status").read_text()
+            switches = sum(int(n) for n in re.findall(r"ctxt_switches:\s+(\d+)", status))
+            cpu_s = (int(fields[11]) + int(fields[12])) / CLK_TCK
+            out.append((int(tid), comm, cpu_s, delay_ns / 1e9, switches))
         except (OSError, ValueError):
             continue
     return out
@@ -153,6 +164,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--probe", action="store_true")
     p.add_argument("--profile", action="store_true")
+    p.add_argument("--native-profile", type=Path, metavar="PERF.DATA")
     args = p.parse_args()
     logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -211,22 +223,28 @@ def main() -> None:
     if args.probe:
         watcher.start()
     io_tids = io_thread_native_ids()
-    cpu0 = {tid: (cpu, delay) for tid, _, cpu, delay in thread_cpu()}
-    t0 = time.monotonic()
-    print("ready", flush=True)
-    for line in sys.stdin:
-        if line.strip() == "stop":
-            break
-    wall = time.monotonic() - t0
+    sampler = None
+    if args.native_profile:
+        sampler = native_profile.ThreadSampler(writer_tid[0], args.native_profile)
+    with sampler or contextlib.nullcontext():
+        cpu0 = {tid: (cpu, delay, sw) for tid, _, cpu, delay, sw in thread_cpu()}
+        t0 = time.monotonic()
+        print("ready", flush=True)
+        for line in sys.stdin:
+            if line.strip() == "stop":
+                break
+        wall = time.monotonic() - t0
     threads = collections.Counter()
     run_delay = collections.Counter()
+    switches = collections.Counter()
     named = {writer_tid[0]: WRITER, **dict.fromkeys(io_tids, SHARD_IO)}
     named.update(dict.fromkeys(service._ingestor.commit_thread_native_ids, COMMIT))
-    for tid, comm, cpu, delay in thread_cpu():
+    for tid, comm, cpu, delay, sw in thread_cpu():
         name = named.get(tid) or THREAD_NAMES.get(comm, comm)
-        cpu_before, delay_before = cpu0.get(tid, (0.0, 0.0))
+        cpu_before, delay_before, sw_before = cpu0.get(tid, (0.0, 0.0, 0))
         threads[name] += cpu - cpu_before
         run_delay[name] += delay - delay_before
+        switches[name] += sw - sw_before
     stop.set()
     service.stop()
     snap = service.counters.snapshot()
@@ -235,6 +253,7 @@ def main() -> None:
         "wall_s": wall,
         "threads_cpu_s": dict(threads.most_common()),
         "threads_run_delay_s": dict(run_delay),
+        "threads_switches": dict(switches),
         "messages_written": sum(s.messages_written for s in stations),
         "bytes_written": snap.bytes_written,
         "duplicates_dropped": sum(s.duplicates_dropped for s in stations),
@@ -253,6 +272,7 @@ def main() -> None:
         "commit_s": commits,
         "commit_phases_s": phases,
         "profile": profile_summary(prof) if prof is not None else None,
+        "native_profile": native_profile.summary(args.native_profile) if sampler is not None else None,
     }
     args.out.write_text(json.dumps(out))
     print("stopped", flush=True)

@@ -7,13 +7,16 @@ m2r: the same stations, now speaking the delivery protocol, burst to the real in
 = IngestService with production settings), which validates, dedupes, writes MCAP shards, fsyncs, renames,
 catalogues and acks. Goodput = payload bytes of complete committed episodes / (first put → last Ack).
 Loss and duplicates are read back from the catalog. A third run profiles the ingest's writer thread
-(cProfile: Python-level costs are inflated; the shard I/O and commit threads are not in it).
+(cProfile: Python-level costs are inflated; the shard I/O and commit threads are not in it); where `perf`
+may sample, a fourth one samples the writer thread at the C level (bench/native_profile.py), which hooks
+nothing and splits its CPU between the interpreter, protobuf, the Zenoh bindings, libc and the kernel.
 """
 
 from __future__ import annotations
 
 import statistics
 
+from bench import native_profile
 from bench.common import Report, Row, Table, bench_args, finish, paired_row, percentile, ratio_row
 from bench.fleet import run_ingest, run_raw
 from bench.ingest_proc import WRITER
@@ -46,6 +49,12 @@ def main() -> None:
         raws.append(max((at[rep] for at in raws_at.values()), key=lambda r: r["bytes_per_s"]))
         m2rs.append(run_ingest(args.work, tpl_path, stations, m2r_eps, mode="burst", tag=f"m2r{rep}"))
     prof = run_ingest(args.work, tpl_path, stations, 1, mode="burst", profile=True, tag="profile")
+    no_perf = native_profile.unavailable()
+    sampled = (
+        None
+        if no_perf
+        else run_ingest(args.work, tpl_path, stations, m2r_eps, mode="burst", native_profile=True, tag="perf")
+    )
 
     def med(xs, key):
         vals = sorted(x[key] for x in xs)
@@ -129,13 +138,22 @@ def main() -> None:
     total_cpu = sum(threads.values())
     msgs = m2rs[len(m2rs) // 2]["catalog"]["messages"]
     delays = ing.get("threads_run_delay_s", {})
+    switches = ing.get("threads_switches", {})
     report.tables.append(
         Table(
             f"Ingest CPU by thread (unprofiled run, {busy:.2f} s first put → last Ack; runnable = ready to "
-            "run but waiting for a core, from /proc schedstat)",
-            ["thread", "CPU s", "% of the run", "µs per message", "runnable s"],
+            "run but waiting for a core, from /proc schedstat; switches: the thread's context switches, "
+            "voluntary and not)",
+            ["thread", "CPU s", "% of the run", "µs per message", "runnable s", "switches per 1000 messages"],
             [
-                [name, cpu, 100 * cpu / busy, 1e6 * cpu / max(msgs, 1), delays.get(name, 0.0)]
+                [
+                    name,
+                    cpu,
+                    100 * cpu / busy,
+                    1e6 * cpu / max(msgs, 1),
+                    delays.get(name, 0.0),
+                    1e3 * switches.get(name, 0) / max(msgs, 1),
+                ]
                 for name, cpu in threads.items()
                 if cpu > 0
             ],
@@ -162,6 +180,7 @@ def main() -> None:
             ][:12],
         )
     )
+    _native_tables(report, sampled, no_perf)
     per_msg_us = 1e6 * writer_cpu / max(msgs, 1)
     ceiling = 1e6 / per_msg_us if per_msg_us else 0.0
     io_us = 1e6 * sum(v for k, v in threads.items() if k.startswith("shard I/O")) / max(msgs, 1)
@@ -256,6 +275,33 @@ def main() -> None:
     acks = [x for m in m2rs for x in m["ack_latency_ms"]]
     report.add(Row("end event → Ack under burst load, p50", percentile(acks, 50), "ms"))
     finish(report, args)
+
+
+def _native_tables(report: Report, sampled: dict | None, no_perf: str | None) -> None:
+    """The writer thread's CPU by shared object (perf), or why there is none."""
+    if sampled is None:
+        report.note(f"No C-level sample of the writer thread: {no_perf}.")
+        return
+    native = sampled["ingest"]["native_profile"]
+    rows = [[k, v] for k, v in native["groups"].items() if v >= 0.5]
+    title = (
+        f"Writer thread sampled by perf at {native['frequency_hz']} Hz (a run of its own, nothing hooked; "
+        f"{native['samples']} samples), CPU by component"
+    )
+    report.tables.append(Table(title, ["component", "% of its samples"], rows))
+    report.tables.append(
+        Table(
+            "Writer thread, top symbols (perf)",
+            ["shared object", "symbol", "% of its samples"],
+            [[t["dso"], t["symbol"], t["share"]] for t in native["top"]],
+        )
+    )
+    shares = "; ".join(f"{k} {v:.0f} %" for k, v in list(native["groups"].items())[:5])
+    report.note(
+        f"At the C level (perf, nothing hooked) the writer thread's CPU went to: {shares}. No single "
+        "symbol dominates, so no one change to the Python removes much of it; the interpreter's share, "
+        "spread over every message, is what a compiled hot path would take out."
+    )
 
 
 def _pipeline_us(run: dict, messages: int) -> dict[str, float]:
