@@ -1,7 +1,8 @@
 """6. Twin: physics steps/s of the project's stepping vs bare mujoco.mj_step, and the twin's real-time factor.
 
-Physics (no rendering), the robot variant's model at 500 Hz, alternated on the same model and data, in
-steps per CPU-second of the measuring thread (each ratio the median of the runs' back-to-back pairs):
+Physics (no rendering), the robot variant's model at 500 Hz, on the same model and data, alternating with
+its baseline in slices of 500 steps, in steps per CPU-second of the measuring thread (each ratio the
+median of the runs' ratios):
     baseline   mujoco.mj_step(model, data, nstep=n): the steps in C, no Python per step
     SimWorld   services.sim.world.SimWorld.step() per physics step
     TwinRobot  services.robot.twin.TwinRobot's physics path (TwinRobot._advance: both arms' servo
@@ -32,15 +33,21 @@ import time
 from bench.common import PY, REPO, Report, Row, Table, bench_args, finish, paired_row, short_func
 
 
-def _rate(fn, seconds: float) -> float:
-    """Calls fn(k) with growing k for `seconds` of this thread's CPU time (time.thread_time: physics is
-    single-threaded, so the neighbours' load does not count); returns steps per CPU-second."""
-    k, total, t0 = 200, 0, time.thread_time()
-    while (elapsed := time.thread_time() - t0) < seconds:
-        fn(k)
-        total += k
-        k = min(k * 2, 20000)
-    return total / elapsed
+def _paired_rates(fn, baseline, seconds: float, slice_steps: int = 500) -> tuple[float, float]:
+    """Steps per CPU-second of fn(k) and baseline(k), the two alternating in slices of `slice_steps` steps
+    until each had `seconds` of this thread's CPU time (time.thread_time: physics is single-threaded, so
+    the neighbours' load does not count). Slices of a few ms put both sides on the same state of a shared
+    machine, whose speed can change by half from one second to the next."""
+    fn_s = base_s = 0.0
+    steps = 0
+    while fn_s < seconds or base_s < seconds:
+        t0 = time.thread_time()
+        fn(slice_steps)
+        t1 = time.thread_time()
+        baseline(slice_steps)
+        t2 = time.thread_time()
+        fn_s, base_s, steps = fn_s + t1 - t0, base_s + t2 - t1, steps + slice_steps
+    return steps / fn_s, steps / base_s
 
 
 def main() -> None:
@@ -92,12 +99,14 @@ def main() -> None:
 
     bare_r, proj_r, twin_r, twin_bare_r = [], [], [], []
     for _ in range(reps):
-        bare_r.append(_rate(bare, secs))
-        proj_r.append(_rate(project, secs))
+        proj, base = _paired_rates(project, bare, secs)
+        proj_r.append(proj)
+        bare_r.append(base)
         if twin is not None:
             tm, td = twin.world.model, twin.world.data
-            twin_bare_r.append(_rate(lambda k, tm=tm, td=td: step(tm, td, nstep=k), secs))
-            twin_r.append(_rate(twin_physics, secs))
+            tw, base = _paired_rates(twin_physics, lambda k, tm=tm, td=td: step(tm, td, nstep=k), secs)
+            twin_r.append(tw)
+            twin_bare_r.append(base)
     med = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
     periods_r, periods_bare_r, ticks_r, ticks_bare_r = [], [], [], []
     if twin is not None:
