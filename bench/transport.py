@@ -36,18 +36,21 @@ def main() -> None:
     tpl_path = ensure(args.template, args.work)
     tpl = Template.load(tpl_path)
     stations = 4
-    reps = 2 if args.quick else 4
+    reps = 2 if args.quick else 6
     raw_eps = m2r_eps = 4 if args.quick else 8  # the same messages to both receivers
     # The ingest raises its own threads' priority ([ingest] nice); the bare subscriber runs at the default
-    # and at that priority too, and each pair's baseline is the faster of the two, so no ratio comes from
-    # the priority alone.
+    # and at that priority too, and the baseline is the priority faster on its median over the runs, so
+    # no ratio comes from the priority alone. (Taking the faster of the two runs in each pair instead
+    # would favour whichever run caught the shared machine in a fast spell: its speed changes by half
+    # from one second to the next.)
     nice = IngestSettings().nice
-    raws, m2rs, raws_at = [], [], {0: [], nice: []}
+    m2rs, raws_at = [], {0: [], nice: []}
     for rep in range(reps):  # alternated, so both see the same neighbours' load
         for n in raws_at:
             raws_at[n].append(run_raw(args.work, tpl_path, stations, raw_eps, tag=f"raw{rep}n{n}", nice=n))
-        raws.append(max((at[rep] for at in raws_at.values()), key=lambda r: r["bytes_per_s"]))
         m2rs.append(run_ingest(args.work, tpl_path, stations, m2r_eps, mode="burst", tag=f"m2r{rep}"))
+    faster = max(raws_at, key=lambda n: statistics.median(r["bytes_per_s"] for r in raws_at[n]))
+    raws = raws_at[faster]  # raws[i] pairs with m2rs[i]: they ran back to back
     prof = run_ingest(args.work, tpl_path, stations, 1, mode="burst", profile=True, tag="profile")
     no_perf = native_profile.unavailable()
     sampled = (
@@ -202,7 +205,8 @@ def main() -> None:
         "default of `[ingest] nice`; below 0 it needs root, CAP_SYS_NICE or the unit's LimitNICE), the "
         "stations, the router and the ingest's Zenoh threads at nice 0; the bare subscriber at nice "
         + " and at nice ".join(f"{n} ({v:.1f} MB/s, median)" for n, v in med_at.items())
-        + ", and each pair's baseline is the faster of the two."
+        + f"; the baseline is the faster of the two on its median, nice {faster}, each of its runs paired "
+        "with the m2r run right after it."
     )
     mc, rc = m2rs[len(m2rs) // 2]["cpu"], raws[len(raws) // 2]["cpu"]
     report.note(
