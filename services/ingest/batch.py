@@ -26,7 +26,7 @@ from services.common import wire
 from services.common.errors import WireError
 from services.ingest.counters import Counters
 from services.ingest.mcap_records import STREAM_CHANNEL
-from services.ingest.validate import HEADER_ONLY_STREAMS, PROTOBUF_MIME, Limits, parse_stream_key
+from services.ingest.validate import HEADER_ONLY_STREAMS, PROTOBUF_MIME, Envelope, Limits, parse_stream_key
 
 if TYPE_CHECKING:
     from services.ingest.ingestor import _Open
@@ -45,10 +45,8 @@ class _Route(NamedTuple):
     enum: int  # the header's stream value
     channel: int  # the shard channel
     encoding: zenoh.Encoding | None  # the only one the stream accepts (equal objects format equal strings)
-    # The whole message's parser, for a stream the shard writer needs decoded (stereo frames: their JPEGs);
-    # None: only the header is read, from an Envelope (decode_for_ingest's view of the stream).
-    decode: Callable[[bytes], Message] | None
-    whole: bool
+    decode: Callable[[bytes], Message] | None  # as decode_for_ingest does: the header, or all of it
+    whole: bool  # the shard writer needs the decoded message (stereo frames: their JPEGs)
 
 
 _SLOW = _Route("", "", -1, -1, None, None, False)  # a key the hot path leaves to _on_live (events, bad keys)
@@ -64,7 +62,6 @@ class BatchPath:
     _limits: Limits
     _open: dict[str, _Open]
     _routes: dict[str, _Route]  # key → what the hot path needs of it (MAX_ROUTES at most)
-    _envelope: Message  # an Envelope, reused: header-only samples are parsed into it (see handle_samples)
     _wall_ns: Callable[[], int]
     _mono_s: Callable[[], float]
     _on_live: Callable[[str, str, bytes], None]  # the reference path, one sample
@@ -89,11 +86,6 @@ class BatchPath:
         max_bytes = self._limits.max_payload_bytes
         latest_ok = self._wall_ns() + self._limits.future_tolerance_ns
         walls = self.stored_walls
-        # Parsing into one Envelope again and again costs about 15 % less (the parse and the header's
-        # fields, measured) than a new one per sample. ParseFromString clears it first, and nothing keeps
-        # it or its header past the sample's iteration (test_batch: never read with the one before's).
-        envelope = self._envelope
-        parse_envelope = envelope.ParseFromString
         done: dict[_Open, list[int]] = {}  # → [messages, bytes] stored inline, not yet accounted
         for key, encoding, payload in samples:
             route = routes.get(key)
@@ -102,11 +94,10 @@ class BatchPath:
             station, stream, enum, channel, route_encoding, decode, whole = route
             if route_encoding == encoding and len(payload) <= max_bytes:
                 try:
-                    if decode is None:
-                        parse_envelope(payload)
-                        message = envelope
-                    else:
-                        message = decode(payload)
+                    # A new message per sample: parsing into one reused message is ~15 % cheaper but
+                    # upb frees an arena only with its message, so the reused one grows with every
+                    # parse (+67 MB per 300 k samples; benchmark 2 caught it as unbounded RSS).
+                    message = decode(payload)
                     h = message.header
                 except DecodeError:
                     h = None
@@ -190,7 +181,7 @@ class BatchPath:
         if stream in _HOT_STREAMS:
             schema = wire.schema_name(wire.STREAM_MESSAGES[stream])
             whole = stream not in HEADER_ONLY_STREAMS
-            decode = wire.STREAM_MESSAGES[stream].FromString if whole else None
+            decode = (wire.STREAM_MESSAGES[stream] if whole else Envelope).FromString
             encoding = zenoh.Encoding(f"{PROTOBUF_MIME};{schema}")
             route = _Route(
                 station, stream, wire.STREAM_ENUM[stream], STREAM_CHANNEL[stream], encoding, decode, whole

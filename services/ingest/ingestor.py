@@ -57,7 +57,7 @@ from services.ingest.items import Alive, Live, QueryDone, Reply, Transport
 from services.ingest.recovery import recover_all, remove_temporaries
 from services.ingest.settings import IngestSettings
 from services.ingest.shard_writer import FINAL_SUFFIX, ShardWriter, final_path, partial_path
-from services.ingest.validate import Accepted, Envelope, Limits, validate_live, validate_reply
+from services.ingest.validate import Accepted, Limits, validate_live, validate_reply
 
 log = logging.getLogger("m2r.ingest")
 
@@ -113,7 +113,6 @@ class Ingestor(BatchPath):
         self._closed: dict[str, tuple[str, str, str]] = {}  # uid → (station, status, sha256)
         self._committing: dict[str, str] = {}  # uid → station, handed to the commit threads
         self._routes = {}  # batch.py's per-key cache
-        self._envelope = Envelope()  # batch.py parses header-only samples into it
         self._post_committed = post_committed
         self._commit_ctx = CommitContext(home, transport, counters, wall_ns, mono_s)
         self._commit_pool: CommitPool | None = None

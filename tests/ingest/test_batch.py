@@ -150,30 +150,6 @@ def test_bad_samples_in_a_batch_are_counted_by_reason_and_the_rest_is_stored(
     ingestor.shutdown()
 
 
-def test_a_sample_is_never_read_with_the_header_of_the_one_before(tmp_path: Path) -> None:
-    """Header-only samples are parsed into one reused Envelope: whatever the sample before it held, a
-    sample without a header, or one that does not decode, is judged on its own bytes."""
-    ingestor, _ = make(tmp_path, stations=["st-1"])
-    episode = build_episode("st-1", SMALL)
-    good = samples_of(episode)
-    joints = [s for s in good if s[0].endswith("/joints")]
-    partial = header_pb2.Header(seq=40, capture_mono_ns=1, capture_wall_ns=time.time_ns())  # no names
-    follow = [
-        joints_pb2.JointState(header=partial).SerializeToString(),  # only the seq and stamps are new
-        joints_pb2.JointState().SerializeToString(),  # no header at all
-        b"\x0a\x02\x0a",  # a header cut short: undecodable
-        joints_pb2.JointState(header=header(uid=episode.uid, seq=50)).SerializeToString()[:-1],  # truncated
-    ]
-    batch = list(good[:3])  # the start event and the first samples: the episode is open
-    for sample, bad in zip(joints[1:], follow, strict=False):
-        batch += [sample, (key("st-1", "joints"), enc("joints"), bad)]
-    ingestor.handle_samples(batch)
-    snap = ingestor.counters.snapshot()
-    assert dict(snap.rejected) == {"header_mismatch": 2, "undecodable": 2}
-    assert snap.stations["st-1"].duplicates_dropped == 0
-    ingestor.shutdown()
-
-
 def _shuffled(episode: FakeEpisode, rng: random.Random) -> list[tuple[str, int, bytes]]:
     """The episode with local reorderings, duplicates and drops, like a lossy, reordering network."""
     order = list(episode.order)
