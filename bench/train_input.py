@@ -11,15 +11,17 @@ collated as float tensors in memory.
 Data wait = the time the DataLoader alone takes to produce the epoch's batches, over the epoch's time.
 Rates are per CPU-second of the training thread (torch at 1 intra-op thread, no loader workers: all the
 work is on that thread), so the neighbours' load does not skew the pair; wall-clock rates are shown too.
+The two paths alternate, each first in turn; a ratio is the median of the back-to-back pairs' ratios.
 """
 
 from __future__ import annotations
 
 import shutil
+import statistics
 import time
 from pathlib import Path
 
-from bench.common import Report, Row, Table, bench_args, finish, ratio_row, short_func
+from bench.common import Report, Row, Table, bench_args, finish, paired_row, ratio_row, short_func
 from bench.template import ensure
 
 SUBTASKS = ("GraspBottle", "GraspCap", "Rotate")
@@ -81,7 +83,7 @@ def main() -> None:
         )
     )
     samples = 1536 if args.quick else 4096
-    reps = 2 if args.quick else 4
+    reps = 2 if args.quick else 6
     rows, summary = [], []
     cases = [("GraspBottle", "gaze"), ("GraspBottle", "global"), ("Rotate", "force")]
     if args.quick:
@@ -132,13 +134,19 @@ def main() -> None:
         c, m, d = med(cache_sps), med(mem_sps), med(data_s)
         wait = d / (n / c)
         name = f"{subtask}.{role} ({spec.kind(role)})"
-        report.add(
-            ratio_row(f"{name} samples/s from the cache", c, m, "samples/CPU-s", "in-memory tensors", 0.90)
+        # The median of the pairs' ratios: each pair ran back to back, and the shared machine's speed
+        # drifts by half over the minutes the repeats take.
+        ratio = paired_row(
+            f"{name} samples/s from the cache", cache_sps, mem_sps, "samples/CPU-s", "in-memory tensors", 0.90
         )
+        report.add(ratio)
         report.add(Row(f"{name} data wait", 100 * wait, "% of step time", target="< 10 %", met=wait < 0.10))
         wc, wm = med(wall["cache"]), med(wall["memory"])
-        rows.append([name, n, c, m, c / m, wc, wm, wc / wm, 1e3 * d / (n / profile.batch_size), 100 * wait])
-        summary.append((name, c / m, wait))
+        ratio_wall = statistics.median(a / b for a, b in zip(wall["cache"], wall["memory"], strict=True))
+        rows.append(
+            [name, n, c, m, ratio.ratio, wc, wm, ratio_wall, 1e3 * d / (n / profile.batch_size), 100 * wait]
+        )
+        summary.append((name, ratio.ratio, wait))
     report.tables.append(
         Table(
             f"One epoch per run, batch {profile.batch_size}, torch threads {torch.get_num_threads()}, "
@@ -148,10 +156,10 @@ def main() -> None:
                 "samples",
                 "cache samples/CPU-s",
                 "memory samples/CPU-s",
-                "ratio",
+                "ratio (median of the pairs)",
                 "cache samples/s (wall)",
                 "memory samples/s (wall)",
-                "ratio (wall)",
+                "ratio (wall, median of the pairs)",
                 "data CPU ms/batch",
                 "data wait %",
             ],
