@@ -7,6 +7,7 @@ and the kernel. Used by bench/ingest_proc.py (`--native-profile`) on the ingest'
     with ThreadSampler(tid, out_path):   # perf record -t TID, stopped like Ctrl-C
         ...
     summary(out_path)                    # {"samples": N, "groups": {...: share}, "top": [...]}
+                                         # or {"error": why} when perf recorded nothing readable
 
 Needs the `perf` tool and the right to sample (root, or kernel.perf_event_paranoid ≤ 1); `unavailable()`
 says why not, and the benchmark leaves the table out with that reason.
@@ -61,11 +62,13 @@ class ThreadSampler:
         self._proc: subprocess.Popen | None = None
 
     def __enter__(self) -> ThreadSampler:
-        self._proc = subprocess.Popen(
-            ["perf", "record", "-q", "-F", str(FREQUENCY_HZ), "-t", str(self.tid), "-o", str(self.out)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
+        # perf's messages go to a file beside its data (a pipe nobody reads could fill and stall it)
+        with open(log_path(self.out), "w") as log:
+            self._proc = subprocess.Popen(
+                ["perf", "record", "-q", "-F", str(FREQUENCY_HZ), "-t", str(self.tid), "-o", str(self.out)],
+                stdout=subprocess.DEVNULL,
+                stderr=log,
+            )
         time.sleep(0.3)  # perf attaches before the caller says it is ready
         return self
 
@@ -80,6 +83,10 @@ class ThreadSampler:
             self._proc.wait()
 
 
+def log_path(data: Path) -> Path:
+    return data.with_name(data.name + ".log")
+
+
 def group_of(dso: str) -> str:
     for needle, name in GROUPS:
         if needle in dso:
@@ -88,14 +95,22 @@ def group_of(dso: str) -> str:
 
 
 def summary(data: Path, top: int = 12) -> dict:
-    """Shares of the samples by component and the top symbols, from `perf report` on `data`."""
-    out = subprocess.run(
-        ["perf", "report", "-i", str(data), "--stdio", "--no-children", "-g", "none", "--sort", "dso,sym"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=True,
-    ).stdout
+    """Shares of the samples by component and the top symbols, from `perf report` on `data`; {"error": why}
+    when there is nothing to report (a failed recording must not cost the benchmark its other figures)."""
+    try:
+        report = subprocess.run(
+            ["perf", "report", "-i", str(data), "--stdio", "--no-children", "-g", "none", "-s", "dso,sym"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return {"error": f"perf report failed: {e}"}
+    if report.returncode != 0:
+        said = [*_lines(log_path(data)), *report.stderr.strip().splitlines()]
+        why = said[-1] if said else f"exit {report.returncode}"
+        return {"error": f"perf recorded nothing readable: {why}"}
+    out = report.stdout
     groups: collections.Counter[str] = collections.Counter()
     symbols: list[tuple[float, str, str]] = []
     samples = 0
@@ -117,6 +132,13 @@ def summary(data: Path, top: int = 12) -> dict:
         "groups": {k: round(v, 2) for k, v in groups.most_common()},
         "top": [{"share": p, "dso": d, "symbol": s[:90]} for p, d, s in symbols[:top]],
     }
+
+
+def _lines(path: Path) -> list[str]:
+    try:
+        return path.read_text().strip().splitlines()
+    except OSError:
+        return []
 
 
 def _count(text: str) -> int:

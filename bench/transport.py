@@ -287,6 +287,9 @@ def _native_tables(report: Report, sampled: dict | None, no_perf: str | None) ->
         report.note(f"No C-level sample of the writer thread: {no_perf}.")
         return
     native = sampled["ingest"]["native_profile"]
+    if "error" in native:
+        report.note(f"No C-level sample of the writer thread: {native['error']}.")
+        return
     rows = [[k, v] for k, v in native["groups"].items() if v >= 0.5]
     title = (
         f"Writer thread sampled by perf at {native['frequency_hz']} Hz (a run of its own, nothing hooked; "
