@@ -142,6 +142,7 @@ def run_ingest(
     probe: bool = False,
     profile: bool = False,
     native_profile: bool = False,
+    python_loop: bool = False,
     tag: str = "m2r",
     ack_timeout_s: float = 120.0,
 ) -> dict:
@@ -156,7 +157,7 @@ def run_ingest(
             ingest_out = work / f"{tag}-ingest.json"
             argv = [PY, "-m", "bench.ingest_proc", "--endpoint", r.endpoint, "--fleet", FLEET]
             argv += ["--home", str(home), "--out", str(ingest_out)]
-            argv += ["--probe"] * probe + ["--profile"] * profile
+            argv += ["--probe"] * probe + ["--profile"] * profile + ["--python-loop"] * python_loop
             if native_profile:  # perf record of the writer thread (bench/native_profile.py)
                 argv += ["--native-profile", str(work / f"{tag}-writer.perf")]
             ingest = Child(f"{tag}-ingest", argv, logs)

@@ -1,6 +1,7 @@
 """The real ingest (services.ingest.service.IngestService, production settings), with measuring hooks.
 
     python -m bench.ingest_proc --endpoint EP --fleet F --home DIR --out OUT.json [--probe] [--profile]
+        [--python-loop]
 
 Nothing of the ingest is replaced; a few methods are wrapped to observe them:
 
@@ -16,6 +17,9 @@ Nothing of the ingest is replaced; a few methods are wrapped to observe them:
     --native-profile PERF.DATA
                `perf record` of the writer thread (bench/native_profile.py): its CPU by shared object,
                with nothing of Python hooked
+
+    --python-loop
+               the batch loop in Python (batch.py's reference) instead of its compiled twin, for comparison
 
 Always: CPU time, run delay and context switches per thread (/proc/self/task/*/stat, schedstat, status;
 Zenoh's Rust threads have names, the Python threads — writer, shard I/O, commit — are told apart by their
@@ -165,8 +169,11 @@ def main() -> None:
     p.add_argument("--probe", action="store_true")
     p.add_argument("--profile", action="store_true")
     p.add_argument("--native-profile", type=Path, metavar="PERF.DATA")
+    p.add_argument("--python-loop", action="store_true")
     args = p.parse_args()
     logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.python_loop:
+        Ingestor.handle_samples = Ingestor.handle_samples_reference
 
     latency = array("q")
     commits: list[float] = []

@@ -44,11 +44,15 @@ def main() -> None:
     # would favour whichever run caught the shared machine in a fast spell: its speed changes by half
     # from one second to the next.)
     nice = IngestSettings().nice
-    m2rs, raws_at = [], {0: [], nice: []}
+    m2rs, pys, raws_at = [], [], {0: [], nice: []}
     for rep in range(reps):  # alternated, so both see the same neighbours' load
         for n in raws_at:
             raws_at[n].append(run_raw(args.work, tpl_path, stations, raw_eps, tag=f"raw{rep}n{n}", nice=n))
         m2rs.append(run_ingest(args.work, tpl_path, stations, m2r_eps, mode="burst", tag=f"m2r{rep}"))
+        # the same ingest with its batch loop in Python (batch.py) instead of compiled: what that bought
+        pys.append(
+            run_ingest(args.work, tpl_path, stations, m2r_eps, mode="burst", python_loop=True, tag=f"py{rep}")
+        )
     faster = max(raws_at, key=lambda n: statistics.median(r["bytes_per_s"] for r in raws_at[n]))
     raws = raws_at[faster]  # raws[i] pairs with m2rs[i]: they ran back to back
     prof = run_ingest(args.work, tpl_path, stations, 1, mode="burst", profile=True, tag="profile")
@@ -83,11 +87,12 @@ def main() -> None:
             0.50,
         )
     )
-    lost = sum(m["catalog"]["lost"] for m in m2rs)
-    dups = sum(m["catalog"]["duplicates"] for m in m2rs)
-    missing = sum(m["catalog"]["episodes"] - m["catalog"]["complete"] for m in m2rs)
-    gaps = sum(m["catalog"]["gaps_requested"] for m in m2rs)
-    episodes = sum(m["catalog"]["episodes"] for m in m2rs)
+    both = m2rs + pys  # the Python loop must lose nothing either
+    lost = sum(m["catalog"]["lost"] for m in both)
+    dups = sum(m["catalog"]["duplicates"] for m in both)
+    missing = sum(m["catalog"]["episodes"] - m["catalog"]["complete"] for m in both)
+    gaps = sum(m["catalog"]["gaps_requested"] for m in both)
+    episodes = sum(m["catalog"]["episodes"] for m in both)
     report.add(
         Row(
             "loss / duplicates in the catalog",
@@ -100,6 +105,27 @@ def main() -> None:
     )
     raw_lost = sum(r["expected"] - r["messages"] for at in raws_at.values() for r in at)
     report.add(Row("baseline messages not received", raw_lost, "", target="0", met=raw_lost == 0))
+    py_ratio = statistics.median(p["bytes_per_s"] / r["bytes_per_s"] for p, r in zip(pys, raws, strict=True))
+    report.add(
+        Row(
+            "ingest goodput with its batch loop in Python (batch.py, not compiled), bytes/s",
+            statistics.median(p["bytes_per_s"] for p in pys) / 1e6,
+            "MB/s",
+            statistics.median(r["bytes_per_s"] for r in raws) / 1e6,
+            "raw zenoh, the faster priority",
+            py_ratio,
+        )
+    )
+    report.add(
+        Row(
+            "writer thread CPU per message (ratio: the compiled loop's over the Python loop's)",
+            statistics.median(_writer_us(m) for m in m2rs),
+            "µs",
+            statistics.median(_writer_us(p) for p in pys),
+            "the Python loop",
+            statistics.median(_writer_us(m) / _writer_us(p) for m, p in zip(m2rs, pys, strict=True)),
+        )
+    )
 
     cols = ["run", "MB/s", "k msg/s", "s", "messages", "CPU % sub/ingest", "CPU % router", "CPU % stations"]
     rows = []
@@ -119,18 +145,19 @@ def main() -> None:
                     r["cpu"]["stations"],
                 ]
             )
-        rows.append(
-            [
-                f"m2r ingest #{i + 1}",
-                m["bytes_per_s"] / 1e6,
-                m["msgs_per_s"] / 1e3,
-                m["seconds"],
-                m["catalog"]["messages"],
-                m["cpu"]["ingest"],
-                m["cpu"]["router"],
-                m["cpu"]["stations"],
-            ]
-        )
+        for label, run in ((f"m2r ingest #{i + 1}", m), (f"m2r ingest #{i + 1}, Python loop", pys[i])):
+            rows.append(
+                [
+                    label,
+                    run["bytes_per_s"] / 1e6,
+                    run["msgs_per_s"] / 1e3,
+                    run["seconds"],
+                    run["catalog"]["messages"],
+                    run["cpu"]["ingest"],
+                    run["cpu"]["router"],
+                    run["cpu"]["stations"],
+                ]
+            )
     report.tables.append(Table("Runs (payload mix of one station: " + mix(tpl) + ")", cols, rows))
 
     # Where the ingest's time goes: threads, then the writer thread's profile.
@@ -279,6 +306,11 @@ def main() -> None:
     acks = [x for m in m2rs for x in m["ack_latency_ms"]]
     report.add(Row("end event → Ack under burst load, p50", percentile(acks, 50), "ms"))
     finish(report, args)
+
+
+def _writer_us(run: dict) -> float:
+    """The writer thread's CPU per committed message in one ingest run, µs."""
+    return 1e6 * run["ingest"]["threads_cpu_s"].get(WRITER, 0.0) / max(run["catalog"]["messages"], 1)
 
 
 def _native_tables(report: Report, sampled: dict | None, no_perf: str | None) -> None:

@@ -11,6 +11,10 @@ said of a key, so the common case parses no key and looks up no schema. A key it
 the network too (Transport.declare_key): Zenoh matches a sample whose key it has not been told of against
 every subscription and computes its route afresh; declared, the ingest's receiving threads took half the
 CPU (2.2 → 1.2 µs a sample in benchmark 1's burst, measured on this project's 2-core machine).
+
+The loop below is the reference; the ingest runs the same loop compiled (batch_compiled.pyx, built at
+install), which reads the header off the wire instead of making Python objects of it: 2.5 → 1.1 µs a
+message on a station's mix, measured. Where it was not built (no C compiler), this one runs.
 """
 
 from __future__ import annotations
@@ -27,6 +31,11 @@ from services.common.errors import WireError
 from services.ingest.counters import Counters
 from services.ingest.mcap_records import STREAM_CHANNEL
 from services.ingest.validate import HEADER_ONLY_STREAMS, PROTOBUF_MIME, Envelope, Limits, parse_stream_key
+
+try:
+    from services.ingest import batch_compiled
+except ImportError:  # not built: no C compiler at install (pyproject.toml); the reference loop runs
+    batch_compiled = None
 
 if TYPE_CHECKING:
     from services.ingest.ingestor import _Open
@@ -68,7 +77,7 @@ class BatchPath:
     _write_failed: Callable[[_Open, OSError], None]
     transport: Transport
 
-    def handle_samples(self, samples: Sequence[tuple[str, zenoh.Encoding | str, bytes]]) -> None:
+    def handle_samples_reference(self, samples: Sequence[tuple[str, zenoh.Encoding | str, bytes]]) -> None:
         """Live samples, (key, encoding, payload) each, in arrival order: the writer thread's hot path. The
         encoding is the sample's zenoh.Encoding as received (formatting it as a string costs more than the
         rest of taking the sample; a string is taken too) and becomes a string only for `_on_live`.
@@ -80,7 +89,7 @@ class BatchPath:
         on its stream (so not a duplicate, not backwards, and no extent to check). Anything else goes
         through `_on_live`, in order, which decides it rule by rule (tests/ingest/test_batch.py checks
         both paths agree). Counters, the episodes' traffic clocks and the latency probe are updated once
-        per batch.
+        per batch. `handle_samples` is this loop, compiled where it was built.
         """
         routes, open_ = self._routes, self._open
         max_bytes = self._limits.max_payload_bytes
@@ -149,6 +158,9 @@ class BatchPath:
             self._flush_batch(done)
             self._one_live(key, str(encoding), payload)
         self._flush_batch(done)
+
+    handle_samples = handle_samples_reference if batch_compiled is None else batch_compiled.handle_samples
+    compiled = batch_compiled is not None  # which loop handle_samples is (the ingest says at start)
 
     def _one_live(self, key: str, encoding: str, payload: bytes) -> None:
         try:

@@ -182,6 +182,11 @@ class IngestService:
             self.stop()
             raise
         log.info("ingest %s: fleet %r, data under %s", self.ingest_id, self.cfg.common.fleet, self.home)
+        if not Ingestor.compiled:
+            log.info(
+                "the ingest's compiled sample loop is not built (no C compiler at install): the same rules "
+                "run in Python, about half as fast a message (services/ingest/batch.py)"
+            )
         if self.settings.max_payload_bytes > self.cfg.common.zenoh.max_message_bytes:
             log.warning(
                 "[ingest] max_payload_bytes (%d) is above [zenoh] max_message_bytes (%d): larger messages "

@@ -3,12 +3,14 @@
 Ingestor.handle_samples checks the common case inline and hands every other sample to `_on_live`, the
 rule-by-rule reference. These tests feed batches mixing good samples with every kind of bad one, and
 random orders with duplicates, gaps and repeats, and compare with the reference path sample by sample.
+Each runs on both forms of the batch loop: batch.py's and its compiled twin (batch_compiled.pyx).
 """
 
 from __future__ import annotations
 
 import random
 import time
+import types
 from pathlib import Path
 
 import pytest
@@ -17,6 +19,8 @@ import zenoh
 from m2r.v1 import delivery_pb2, header_pb2, joints_pb2, stereo_pb2, wrench_pb2
 from services.common import wire
 from services.common.errors import WireError
+from services.ingest import batch_compiled
+from services.ingest.batch import BatchPath
 from services.ingest.catalog import Catalog
 from services.ingest.counters import Counters
 from services.ingest.inbox import Inbox
@@ -46,12 +50,32 @@ def samples_of(episode: FakeEpisode, order=None) -> list[tuple[str, str, bytes]]
     return [(key(episode.station, s), enc(s), p) for s, _, p in (order or episode.order)]
 
 
-def make(home: Path, **settings) -> tuple[Ingestor, FakeNetwork]:
+LOOPS = {
+    "compiled": getattr(batch_compiled, "handle_samples", None),
+    "python": BatchPath.handle_samples_reference,
+}
+
+
+@pytest.fixture(params=list(LOOPS))
+def loop(request):
+    """Each form of the batch loop; the compiled one must be there (`make setup` builds it)."""
+    fn = LOOPS[request.param]
+    assert fn is not None, "services/ingest/batch_compiled.pyx is not built: `make setup` builds it"
+    return fn
+
+
+def test_the_ingest_runs_the_compiled_loop() -> None:
+    assert BatchPath.compiled and BatchPath.handle_samples is batch_compiled.handle_samples
+
+
+def make(home: Path, loop=None, **settings) -> tuple[Ingestor, FakeNetwork]:
     net = FakeNetwork()
     ingestor = Ingestor(
         IngestSettings(**{"chunk_bytes": 4096, "max_payload_bytes": 64 * 1024, **settings}),
         FLEET, home, net, Counters(), ingest_id="test",
     )  # fmt: skip
+    if loop is not None:
+        ingestor.handle_samples = types.MethodType(loop, ingestor)
     ingestor.start()
     return ingestor, net
 
@@ -66,9 +90,9 @@ def header(station="st-1", stream="joints", seq=0, uid="ab" * 16, wall_ns=None) 
 # the service hands the samples' zenoh.Encoding objects over as received; strings are taken too
 @pytest.mark.parametrize("encoding_as", [str, zenoh.Encoding])
 def test_bad_samples_in_a_batch_are_counted_by_reason_and_the_rest_is_stored(
-    tmp_path: Path, encoding_as
+    tmp_path: Path, encoding_as, loop
 ) -> None:
-    ingestor, net = make(tmp_path, stations=["st-1", "st-2"])
+    ingestor, net = make(tmp_path, loop, stations=["st-1", "st-2"])
     episode = build_episode("st-1", SMALL)
     episode.captured = len(episode.order)
     uid = episode.uid
@@ -168,7 +192,7 @@ def _shuffled(episode: FakeEpisode, rng: random.Random) -> list[tuple[str, int, 
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_the_hot_path_agrees_with_the_reference_path(tmp_path: Path, seed: int) -> None:
+def test_the_hot_path_agrees_with_the_reference_path(tmp_path: Path, seed: int, loop) -> None:
     rng = random.Random(seed)
     episodes = [
         build_episode(f"st-{k}", {"joints": 40, "wrench": 90, "gaze": 40, "stereo": 4}) for k in (1, 2)
@@ -189,7 +213,7 @@ def test_the_hot_path_agrees_with_the_reference_path(tmp_path: Path, seed: int) 
     if seed % 2:
         mixed += ends  # ended: committed, or waiting for its gaps
 
-    fast, fast_net = make(tmp_path / "fast")
+    fast, fast_net = make(tmp_path / "fast", loop)
     ref, ref_net = make(tmp_path / "ref")
     slow = []
     fast._on_live = lambda *sample: (slow.append(sample), Ingestor._on_live(fast, *sample))

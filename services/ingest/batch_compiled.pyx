@@ -1,0 +1,308 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True
+"""BatchPath.handle_samples compiled: batch.py's rules for the common case, without its per-message objects.
+
+batch.py's loop is the reference and the fallback (a build without a C compiler runs it); this one
+applies the same rules in the same order and stores the same bytes. tests/ingest/test_batch.py runs
+every batch test on both and compares them sample by sample.
+
+Where the time went in the Python loop (docs/benchmarks.md §1): compiled as it was, it ran no faster, so
+the interpreter's dispatch is not the cost; the objects are. Per message it made a upb message and six
+header fields as Python objects, a struct-packed record header through a method call, and boxed ints
+for every comparison. Here:
+
+- The header is read off the wire directly (`_read_envelope`): the top level of the message walked
+  field by field, so its framing is checked as upb checks it, and the Header's six fields read where
+  they lie. Anything this reader does not take the plain way (a header given twice, which protobuf
+  would merge; a known field with another wire type; groups; a bad varint or length; an episode uid
+  that is not UTF-8) goes to the reference path, where upb decides. So the fast path can only be
+  stricter than upb, never looser.
+- Stereo frames, whose JPEGs the shard writer takes apart, are still decoded whole by upb.
+- The MCAP Message record header is written into its bytes here, and the record appended to the
+  writer's open batch as ShardWriter.add does (shard_writer.py; the tests compare the shards).
+- Stamps are compared as C integers; Python ints are made only for what is stored.
+"""
+
+from cpython.bytes cimport PyBytes_AS_STRING, PyBytes_FromStringAndSize, PyBytes_GET_SIZE
+from cpython.unicode cimport PyUnicode_AsUTF8AndSize
+from libc.stdint cimport int64_t, uint8_t, uint16_t, uint32_t, uint64_t
+from libc.string cimport memcmp
+
+from google.protobuf.message import DecodeError
+
+from services.ingest.mcap_records import MESSAGE_FIXED, MESSAGE_HEADER
+
+cdef Py_ssize_t RECORD_HEAD = MESSAGE_HEADER.size  # opcode u8, length u64, channel u16, sequence u32, 2 × u64
+cdef uint64_t RECORD_FIXED = MESSAGE_FIXED
+cdef uint8_t OPCODE_MESSAGE = 0x05
+cdef uint64_t MAX_TAG = 0xFFFFFFFF  # upb: a tag is a 32-bit varint
+assert RECORD_HEAD == 31 and MESSAGE_HEADER.format == "<BQHIQQ", "keep _record_head in step with MESSAGE_HEADER"
+
+
+cdef struct Head:  # m2r.v1.Header as it lies in the payload (strings point into it)
+    const char *station
+    Py_ssize_t station_len
+    const char *uid
+    Py_ssize_t uid_len
+    uint64_t stream
+    uint64_t seq
+    int64_t mono
+    int64_t wall
+
+
+cdef inline const uint8_t *_varint(const uint8_t *p, const uint8_t *end, uint64_t *out) noexcept nogil:
+    """A varint of at most 10 bytes, as upb reads one; NULL if it is longer or runs past `end`."""
+    cdef uint64_t v = 0
+    cdef int shift = 0
+    cdef uint8_t b
+    while p < end and shift <= 63:
+        b = p[0]
+        p += 1
+        v |= <uint64_t>(b & 0x7F) << shift
+        if b < 0x80:
+            out[0] = v
+            return p
+        shift += 7
+    return NULL
+
+
+cdef inline const uint8_t *_tag(const uint8_t *p, const uint8_t *end, uint64_t *field, uint64_t *wire) noexcept nogil:
+    """A field's tag; NULL where upb would reject it (longer than 32 bits, field number 0)."""
+    cdef uint64_t tag
+    p = _varint(p, end, &tag)
+    if p == NULL or tag > MAX_TAG or tag < 8:
+        return NULL
+    field[0] = tag >> 3
+    wire[0] = tag & 7
+    return p
+
+
+cdef inline const uint8_t *_length(const uint8_t *p, const uint8_t *end, uint64_t *n) noexcept nogil:
+    """A length-delimited field's length, checked to lie within `end`."""
+    p = _varint(p, end, n)
+    if p == NULL or n[0] > <uint64_t>(end - p):
+        return NULL
+    return p
+
+
+cdef inline const uint8_t *_skip(const uint8_t *p, const uint8_t *end, uint64_t wire) noexcept nogil:
+    """Past a field this reader does not use (upb keeps it as unknown without looking inside)."""
+    cdef uint64_t n
+    if wire == 0:
+        return _varint(p, end, &n)
+    if wire == 1:
+        return p + 8 if end - p >= 8 else NULL
+    if wire == 2:
+        p = _length(p, end, &n)
+        return NULL if p == NULL else p + n
+    if wire == 5:
+        return p + 4 if end - p >= 4 else NULL
+    return NULL  # groups (3, 4) and invalid wire types: upb decides, on the reference path
+
+
+cdef bint _read_header(const uint8_t *p, const uint8_t *end, Head *h) noexcept nogil:
+    """The Header's fields (proto3: absent is zero or empty; a field given twice, the last counts)."""
+    cdef uint64_t field, wire, v
+    h.station = <const char *>p
+    h.uid = <const char *>p
+    h.station_len = 0
+    h.uid_len = 0
+    h.stream = 0
+    h.seq = 0
+    h.mono = 0
+    h.wall = 0
+    while p < end:
+        p = _tag(p, end, &field, &wire)
+        if p == NULL:
+            return False
+        if field <= 2:
+            if wire != 2:
+                return False
+            p = _length(p, end, &v)
+            if p == NULL:
+                return False
+            if field == 1:
+                h.station = <const char *>p
+                h.station_len = <Py_ssize_t>v
+            else:
+                h.uid = <const char *>p
+                h.uid_len = <Py_ssize_t>v
+            p += v
+        elif field <= 6:
+            if wire != 0:
+                return False
+            p = _varint(p, end, &v)
+            if p == NULL:
+                return False
+            if field == 3:
+                h.stream = v
+            elif field == 4:
+                h.seq = v
+            elif field == 5:
+                h.mono = <int64_t>v
+            else:
+                h.wall = <int64_t>v
+        else:
+            p = _skip(p, end, wire)
+            if p == NULL:
+                return False
+    return True
+
+
+cdef bint _read_envelope(const uint8_t *p, const uint8_t *end, Head *h) noexcept nogil:
+    """Field 1 of a stream message (its Header, given once) and well-formed framing of all the others."""
+    cdef uint64_t field, wire, n
+    cdef bint found = False
+    while p < end:
+        p = _tag(p, end, &field, &wire)
+        if p == NULL:
+            return False
+        if field == 1:
+            if wire != 2 or found:
+                return False
+            p = _length(p, end, &n)
+            if p == NULL or not _read_header(p, p + n, h):
+                return False
+            p += n
+            found = True
+        else:
+            p = _skip(p, end, wire)
+            if p == NULL:
+                return False
+    return found
+
+
+cdef inline void _le(char *at, uint64_t v, int nbytes) noexcept nogil:
+    cdef int i
+    for i in range(nbytes):
+        at[i] = <char>((v >> (8 * i)) & 0xFF)
+
+
+cdef bytes _record_head(uint16_t channel, uint32_t sequence, uint64_t log_time, Py_ssize_t n):
+    """MESSAGE_HEADER.pack(opcode MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)."""
+    cdef bytes head = PyBytes_FromStringAndSize(NULL, RECORD_HEAD)
+    cdef char *at = PyBytes_AS_STRING(head)
+    at[0] = <char>OPCODE_MESSAGE
+    _le(at + 1, RECORD_FIXED + <uint64_t>n, 8)
+    _le(at + 9, channel, 2)
+    _le(at + 11, sequence, 4)
+    _le(at + 15, log_time, 8)
+    _le(at + 23, log_time, 8)
+    return head
+
+
+def record_head(channel, sequence, log_time, n):
+    """_record_head, for the tests that hold it to MESSAGE_HEADER."""
+    return _record_head(channel, sequence, log_time, n)
+
+
+def read_header(payload: bytes):
+    """The header fields this reader takes from a stream message, or None where it leaves it to upb
+    (station, episode_uid, stream, seq, capture_mono_ns, capture_wall_ns); for the tests."""
+    cdef Head h
+    cdef const uint8_t *p = <const uint8_t *>PyBytes_AS_STRING(payload)
+    if not _read_envelope(p, p + PyBytes_GET_SIZE(payload), &h):
+        return None
+    return (h.station[:h.station_len], h.uid[:h.uid_len], h.stream, h.seq, h.mono, h.wall)
+
+
+def handle_samples(self, samples):
+    """BatchPath.handle_samples (batch.py), compiled: the same contract, rules and results."""
+    cdef dict routes = self._routes
+    cdef dict open_ = self._open
+    cdef Py_ssize_t max_bytes = self._limits.max_payload_bytes
+    cdef int64_t latest_ok = self._wall_ns() + self._limits.future_tolerance_ns
+    cdef dict done = {}  # _Open → [messages, bytes] stored inline, not yet accounted
+    cdef object walls = self.stored_walls
+    cdef tuple route
+    cdef Head h
+    cdef const uint8_t *p
+    cdef const char *station_utf8
+    cdef Py_ssize_t station_len, n
+    cdef int64_t first_wall, last_wall, first_mono, last_mono
+    cdef list parts, acc
+    for key, encoding, payload in samples:
+        found = routes.get(key)
+        if found is None:
+            found = self._route(key)
+        route = <tuple>found  # a _Route: a tuple subclass, read as a tuple
+        # station, stream, enum, channel, encoding, decode, whole (batch._Route)
+        if type(payload) is bytes and route[4] == encoding and PyBytes_GET_SIZE(payload) <= max_bytes:
+            n = PyBytes_GET_SIZE(payload)
+            p = <const uint8_t *>PyBytes_AS_STRING(payload)
+            station_utf8 = PyUnicode_AsUTF8AndSize(route[0], &station_len)
+            if (
+                _read_envelope(p, p + n, &h)
+                and h.station_len == station_len
+                and memcmp(h.station, station_utf8, station_len) == 0
+                and h.stream == <uint64_t>(<long long>route[2])
+                and 0 < h.wall <= latest_ok
+            ):
+                try:
+                    uid = h.uid[:h.uid_len].decode("utf-8")
+                except UnicodeDecodeError:
+                    uid = None  # upb rejects it: the reference path says so
+                op = None if uid is None else open_.get(uid)
+                if op is not None:
+                    ep = op.episode
+                    stream = route[1]
+                    seqs = ep.streams[stream]
+                    seq = h.seq  # a Python int from here: it is stored
+                    message = None
+                    if (
+                        seq > seqs.max_seen
+                        and ep.end_last_seq is None
+                        and ep.station == route[0]
+                        and ep.first_wall_ns is not None
+                    ):
+                        if route[6]:  # whole: decoded by upb, as the reference path does
+                            try:
+                                message = route[5](payload)
+                            except DecodeError:
+                                message = None
+                            if message is None:
+                                self._flush_batch(done)
+                                self._one_live(key, str(encoding), payload)
+                                continue
+                        writer = op.writer
+                        try:
+                            if message is not None:
+                                writer.write(stream, payload, message, seq, h.wall)
+                            else:  # ShardWriter.add, inlined: the record into the open data batch
+                                batch = writer._data
+                                parts = batch.parts
+                                parts.append(_record_head(route[3], <uint32_t>h.seq, <uint64_t>h.wall, n))
+                                parts.append(payload)
+                                batch.size += RECORD_HEAD + n
+                                if batch.size >= writer._chunk_bytes:
+                                    writer._write_chunk(batch)
+                        except OSError as e:
+                            self._flush_batch(done)
+                            self._write_failed(op, e)
+                            continue
+                        if seq == seqs.below:  # no gap below it (else it waits above one: SeqSet.add)
+                            seqs.below = seq + 1
+                        else:
+                            seqs.above.add(seq)
+                        seqs.max_seen = seq
+                        first_wall, last_wall = ep.first_wall_ns, ep.last_wall_ns
+                        if h.wall > last_wall:
+                            ep.last_wall_ns = h.wall
+                        elif h.wall < first_wall:
+                            ep.first_wall_ns = h.wall
+                        first_mono, last_mono = ep.first_mono_ns, ep.last_mono_ns
+                        if h.mono > last_mono:
+                            ep.last_mono_ns = h.mono
+                        elif h.mono < first_mono:
+                            ep.first_mono_ns = h.mono
+                        if walls is not None:
+                            walls.append(h.wall)
+                        acc = done.get(op)
+                        if acc is None:
+                            done[op] = [1, n]
+                        else:
+                            acc[0] += 1
+                            acc[1] += n
+                        continue
+        self._flush_batch(done)
+        self._one_live(key, str(encoding), payload)
+    self._flush_batch(done)
