@@ -46,6 +46,27 @@ log = logging.getLogger("m2r.ingest")
 MAX_ROUTES = 1 << 14  # demo-stream keys remembered by the hot path (3 per station)
 
 
+def drain_reference(
+    recv: Callable[[], zenoh.Sample | None], max_samples: int, max_bytes: int
+) -> tuple[list[tuple[str, zenoh.Encoding, bytes]], int, bool]:
+    """What the subscriber's channel holds (`recv`: its try_recv), up to `max_samples` samples or
+    `max_bytes` bytes, as handle_samples takes them: (the samples, their bytes, whether a limit cut the
+    drain short). `drain` is this, compiled where it was built."""
+    batch: list[tuple[str, zenoh.Encoding, bytes]] = []
+    nbytes = 0
+    while len(batch) < max_samples and nbytes < max_bytes:
+        sample = recv()
+        if sample is None:
+            return batch, nbytes, False
+        payload = sample.payload.to_bytes()
+        nbytes += len(payload)
+        batch.append((str(sample.key_expr), sample.encoding, payload))  # a string only if needed
+    return batch, nbytes, True
+
+
+drain = drain_reference if batch_compiled is None else batch_compiled.drain
+
+
 class _Route(NamedTuple):
     """What the hot path needs of a demo-stream key that passed parse_stream_key."""
 

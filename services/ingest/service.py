@@ -42,6 +42,7 @@ from services.common.errors import M2RError
 from services.common.keys import FleetKeys, KeySpaceError, check_name
 from services.common.paths import m2r_home
 from services.common.session import DEMO_CONGESTION, SessionError, open_session
+from services.ingest.batch import drain
 from services.ingest.counters import Counters
 from services.ingest.inbox import Inbox
 from services.ingest.ingestor import Ingestor
@@ -290,25 +291,12 @@ class IngestService:
 
     def _drain_samples(self) -> tuple[list[tuple[str, zenoh.Encoding, bytes]], bool]:
         """What the demo channel holds (up to the batch limits), and whether a limit cut it short."""
-        subscriber = self._samples
-        if subscriber is None:
+        if self._samples is None:
             return [], False
-        recv = subscriber.try_recv
-        batch: list[tuple[str, zenoh.Encoding, bytes]] = []
-        nbytes = 0
-        while len(batch) < BATCH_MAX_SAMPLES and nbytes < BATCH_MAX_BYTES:
-            sample = recv()
-            if sample is None:
-                break
-            payload = sample.payload.to_bytes()
-            nbytes += len(payload)
-            batch.append((str(sample.key_expr), sample.encoding, payload))  # a string only if needed
-        else:
-            self._note_batch(batch, nbytes)
-            return batch, True
+        batch, nbytes, full = drain(self._samples.try_recv, BATCH_MAX_SAMPLES, BATCH_MAX_BYTES)
         if batch:
             self._note_batch(batch, nbytes)
-        return batch, False
+        return batch, full
 
     def _note_batch(self, batch: list, nbytes: int) -> None:
         self.batches += 1

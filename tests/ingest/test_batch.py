@@ -20,7 +20,7 @@ from m2r.v1 import delivery_pb2, header_pb2, joints_pb2, stereo_pb2, wrench_pb2
 from services.common import wire
 from services.common.errors import WireError
 from services.ingest import batch_compiled
-from services.ingest.batch import BatchPath
+from services.ingest.batch import BatchPath, drain_reference
 from services.ingest.catalog import Catalog
 from services.ingest.counters import Counters
 from services.ingest.inbox import Inbox
@@ -66,6 +66,43 @@ def loop(request):
 
 def test_the_ingest_runs_the_compiled_loop() -> None:
     assert BatchPath.compiled and BatchPath.handle_samples is batch_compiled.handle_samples
+
+
+@pytest.mark.parametrize(
+    "drain", [getattr(batch_compiled, "drain", None), drain_reference], ids=["compiled", "python"]
+)
+def test_a_drain_takes_what_the_channel_holds_up_to_its_limits(drain) -> None:
+    assert drain is not None, "services/ingest/batch_compiled.pyx is not built"
+    config = zenoh.Config()
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("listen/endpoints", "[]")  # one session, nothing bound: its own puts come back
+    session = zenoh.open(config)
+    try:
+        subscriber = session.declare_subscriber(f"m2r/{FLEET}/master/*/*", zenoh.handlers.FifoChannel(256))
+        sent = [
+            (key(f"st-{i % 3}", "joints"), enc("joints") if i % 2 else "zenoh/bytes", bytes([i]) * (i * 7))
+            for i in range(40)
+        ]
+        for k, e, p in sent:
+            session.put(k, p, encoding=e)
+        # a session delivers its own puts to its own subscribers within put(): all 40 are queued
+        got = []
+        first, nbytes, full = drain(subscriber.try_recv, 10, 1 << 20)  # cut by the count
+        assert (len(first), nbytes, full) == (10, sum(len(p) for *_, p in sent[:10]), True)
+        got += first
+        second, nbytes, full = drain(
+            subscriber.try_recv, 100, 300
+        )  # by the bytes: the sample that passes them is in
+        assert full and nbytes >= 300 and nbytes - len(second[-1][2]) < 300
+        got += second
+        rest, _, full = drain(subscriber.try_recv, 100, 1 << 20)  # the rest: the channel ran dry
+        assert not full
+        got += rest
+        assert [(k, str(e), p) for k, e, p in got] == sent
+        assert all(isinstance(e, zenoh.Encoding) for _, e, _ in got)  # as received: a string only if needed
+        assert drain(subscriber.try_recv, 100, 1 << 20) == ([], 0, False)
+    finally:
+        session.close()
 
 
 def make(home: Path, loop=None, **settings) -> tuple[Ingestor, FakeNetwork]:
