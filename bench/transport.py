@@ -337,9 +337,11 @@ def _native_tables(report: Report, sampled: dict | None, no_perf: str | None) ->
     )
     shares = "; ".join(f"{k} {v:.0f} %" for k, v in list(native["groups"].items())[:5])
     report.note(
-        f"At the C level (perf, nothing hooked) the writer thread's CPU went to: {shares}. No single "
-        "symbol dominates, so no one change to the Python removes much of it; the interpreter's share, "
-        "spread over every message, is what a compiled hot path would take out."
+        f"At the C level (perf, nothing hooked) the writer thread's CPU went to: {shares}. The drain and "
+        "the batch loop are compiled (services/ingest/batch_compiled.pyx), so libpython's share is mostly "
+        "not bytecode but the Python objects still made or touched per sample: the Zenoh bindings' "
+        "Sample, ZBytes, KeyExpr and Encoding, the payload's bytes, and the episode's state (dicts, "
+        "attributes, ints). No single symbol dominates."
     )
 
 

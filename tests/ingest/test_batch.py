@@ -9,6 +9,8 @@ Each runs on both forms of the batch loop: batch.py's and its compiled twin (bat
 from __future__ import annotations
 
 import random
+import subprocess
+import sys
 import time
 import types
 from pathlib import Path
@@ -64,8 +66,15 @@ def loop(request):
     return fn
 
 
-def test_the_ingest_runs_the_compiled_loop() -> None:
+def test_the_ingest_runs_the_compiled_loop_and_the_python_one_where_it_is_not_built() -> None:
     assert BatchPath.compiled and BatchPath.handle_samples is batch_compiled.handle_samples
+    not_built = (  # an import of the extension that fails, as on a machine with no C compiler
+        "import sys; sys.modules['services.ingest.batch_compiled'] = None\n"
+        "from services.ingest import batch\n"
+        "assert not batch.BatchPath.compiled and batch.drain is batch.drain_reference\n"
+        "assert batch.BatchPath.handle_samples is batch.BatchPath.handle_samples_reference\n"
+    )
+    subprocess.run([sys.executable, "-c", not_built], check=True, timeout=60)
 
 
 @pytest.mark.parametrize(
