@@ -11,7 +11,8 @@ collated as float tensors in memory.
 Data wait = the time the DataLoader alone takes to produce the epoch's batches, over the epoch's time.
 Rates are per CPU-second of the training thread (torch at 1 intra-op thread, no loader workers: all the
 work is on that thread), so the neighbours' load does not skew the pair; wall-clock rates are shown too.
-The two paths alternate, each first in turn; a ratio is the median of the back-to-back pairs' ratios.
+The two paths alternate every quarter of an epoch, each first in turn; a ratio is the median of the
+pairs' ratios (a pair: one epoch on each path).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from bench.common import Report, Row, Table, bench_args, finish, paired_row, rat
 from bench.template import ensure
 
 SUBTASKS = ("GraspBottle", "GraspCap", "Rotate")
+SLICES = 4  # parts of an epoch, the paths alternating part by part
 
 
 def corpus_home(work: Path, template: Path) -> Path:
@@ -118,14 +120,30 @@ def main() -> None:
 
         cache_sps, mem_sps, data_s, wall = [], [], [], {"cache": [], "memory": []}
         train(fresh(), batches[:4], None, cfg)  # warm-up: the first call pays one-time kernel set-up
-        for rep in range(reps):  # alternated, each path first in turn
-            for path in ("cache", "memory") if rep % 2 == 0 else ("memory", "cache"):
-                feed, out = (data, cache_sps) if path == "cache" else (batches, mem_sps)
-                net = fresh()
-                t0 = time.thread_time()
-                hist = train(net, feed, None, cfg).history[0]
-                out.append(n / (time.thread_time() - t0))
-                wall[path].append(hist["samples_per_s"])
+        # Each epoch in SLICES parts, the two paths alternating part by part (each first in turn), so
+        # both sides of a pair run within a second of each other: the shared machine's speed shifts by
+        # more than the difference measured over a whole epoch's few seconds (one run: 89-97 % for the
+        # same code with whole epochs back to back).
+        per_slice = len(batches) // SLICES * profile.batch_size
+        for rep in range(reps):
+            cpu, seen = {"cache": 0.0, "memory": 0.0}, {"cache": 0, "memory": 0}
+            nets = {"cache": fresh(), "memory": fresh()}
+            for k in range(SLICES):
+                lo = k * per_slice
+                hi = n if k == SLICES - 1 else lo + per_slice
+                feeds = {
+                    "cache": torch.utils.data.Subset(data, order[lo:hi]),  # the same samples as:
+                    "memory": batches[lo // profile.batch_size : -(-hi // profile.batch_size)],
+                }
+                for path in ("cache", "memory") if (rep + k) % 2 == 0 else ("memory", "cache"):
+                    t0, w0 = time.thread_time(), time.perf_counter()
+                    train(nets[path], feeds[path], None, cfg)
+                    cpu[path] += time.thread_time() - t0
+                    seen[path] += time.perf_counter() - w0
+            cache_sps.append(n / cpu["cache"])
+            mem_sps.append(n / cpu["memory"])
+            for path in wall:
+                wall[path].append(n / seen[path])
             t0 = time.thread_time()
             for _batch in DataLoader(data, batch_size=profile.batch_size, shuffle=True, collate_fn=collate):
                 pass
