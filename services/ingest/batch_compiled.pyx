@@ -15,10 +15,10 @@ for every comparison. Here:
 
 - The header is read off the wire directly (`_read_envelope`): the top level of the message walked
   field by field, so its framing is checked as upb checks it, and the Header's six fields read where
-  they lie. Anything this reader does not take the plain way (a header given twice, which protobuf
-  would merge; a known field with another wire type; groups; a bad varint or length; an episode uid
-  that is not UTF-8) goes to the reference path, where upb decides. So the fast path can only be
-  stricter than upb, never looser.
+  they lie. Anything this reader does not take the plain way goes to the reference path, where upb
+  decides: a header given twice (protobuf would merge them); a string field given twice (upb checks
+  every copy's UTF-8); a known field with another wire type; groups; a bad varint or length; an
+  episode uid that is not UTF-8. So the fast path can only be stricter than upb, never looser.
 - Stereo frames, whose JPEGs the shard writer takes apart, are still decoded whole by upb.
 - The MCAP Message record header is written into its bytes here, and the record appended to the
   writer's open batch as ShardWriter.add does (shard_writer.py; the tests compare the shards).
@@ -38,6 +38,7 @@ cdef Py_ssize_t RECORD_HEAD = MESSAGE_HEADER.size  # opcode u8, length u64, chan
 cdef uint64_t RECORD_FIXED = MESSAGE_FIXED
 cdef uint8_t OPCODE_MESSAGE = 0x05
 cdef uint64_t MAX_TAG = 0xFFFFFFFF  # upb: a tag is a 32-bit varint
+INT64_MAX = (1 << 63) - 1
 assert RECORD_HEAD == 31 and MESSAGE_HEADER.format == "<BQHIQQ", "keep _record_head in step with MESSAGE_HEADER"
 
 
@@ -103,8 +104,10 @@ cdef inline const uint8_t *_skip(const uint8_t *p, const uint8_t *end, uint64_t 
 
 
 cdef bint _read_header(const uint8_t *p, const uint8_t *end, Head *h) noexcept nogil:
-    """The Header's fields (proto3: absent is zero or empty; a field given twice, the last counts)."""
+    """The Header's fields (proto3: absent is zero or empty; a number given twice, the last counts; a
+    string given twice is left to upb)."""
     cdef uint64_t field, wire, v
+    cdef int strings_seen = 0  # bit 1: station, bit 2: episode_uid
     h.station = <const char *>p
     h.uid = <const char *>p
     h.station_len = 0
@@ -118,8 +121,10 @@ cdef bint _read_header(const uint8_t *p, const uint8_t *end, Head *h) noexcept n
         if p == NULL:
             return False
         if field <= 2:
-            if wire != 2:
+            # A string given twice: upb checks every copy's UTF-8, the loop only the last one's.
+            if wire != 2 or strings_seen & field:
                 return False
+            strings_seen |= field
             p = _length(p, end, &v)
             if p == NULL:
                 return False
@@ -198,7 +203,7 @@ def record_head(channel, sequence, log_time, n):
     return _record_head(channel, sequence, log_time, n)
 
 
-def read_header(payload: bytes):
+def read_header(bytes payload not None):
     """The header fields this reader takes from a stream message, or None where it leaves it to upb
     (station, episode_uid, stream, seq, capture_mono_ns, capture_wall_ns); for the tests."""
     cdef Head h
@@ -227,7 +232,8 @@ def handle_samples(self, samples):
     cdef dict routes = self._routes
     cdef dict open_ = self._open
     cdef Py_ssize_t max_bytes = self._limits.max_payload_bytes
-    cdef int64_t latest_ok = self._wall_ns() + self._limits.future_tolerance_ns
+    # (a Python int first: a clock or tolerance that puts it past int64 makes every stamp acceptable)
+    cdef int64_t latest_ok = min(self._wall_ns() + self._limits.future_tolerance_ns, INT64_MAX)
     cdef dict done = {}  # _Open → [messages, bytes] stored inline, not yet accounted
     cdef object walls = self.stored_walls
     cdef tuple route

@@ -57,6 +57,16 @@ def _camera(eye: str, seed: int) -> stereo_pb2.CameraImage:
     )  # fmt: skip
 
 
+def varint(n: int) -> bytes:
+    """n as a protobuf varint, for wire bytes a serializer would not write."""
+    out = bytearray()
+    while True:
+        out.append((n & 0x7F) | (0x80 if n > 0x7F else 0))
+        n >>= 7
+        if not n:
+            return bytes(out)
+
+
 def stream_message(stream: str, header: header_pb2.Header, i: int):
     """A populated message of `stream` with `header`; `i` varies the values."""
     if stream == "joints":

@@ -34,7 +34,7 @@ from services.ingest.shard_reader import read_shard, salvage_chunks
 from services.ingest.validate import Limits, validate_live
 from tests.conftest import wait_until
 from tests.ingest.conftest import FLEET, running_ingest, wait_committed
-from tests.ingest.fake_master import FakeEpisode, FakeMaster, build_episode, stream_message
+from tests.ingest.fake_master import FakeEpisode, FakeMaster, build_episode, stream_message, varint
 from tests.ingest.test_ingestor import FakeNetwork, _end_payload
 
 SMALL = {"joints": 6, "wrench": 12, "gaze": 6, "stereo": 2}
@@ -365,3 +365,74 @@ def test_the_inbox_hands_over_everything_queued_at_once() -> None:
     inbox.close()
     inbox.wait(5.0)  # closed: never waits
     assert not inbox.put_control("d") and inbox.drain() == []
+
+
+def test_both_loops_store_and_reject_edge_values_alike(tmp_path: Path) -> None:
+    """Stamps at and past the tolerance's edge, seqs past 32 bits, a stream number past 32 bits, the
+    latency probe's list: the compiled loop and the Python one end in the same state."""
+    now = time.time_ns()
+    episode = build_episode("st-1", SMALL)
+    uid = episode.uid
+    edge = now + 5 * 10**9  # the default future tolerance, from the frozen clock below
+
+    def joints(seq: int, **fields) -> bytes:
+        return joints_pb2.JointState(header=header(uid=uid, seq=seq, **fields)).SerializeToString()
+
+    no_stream = header(uid=uid, seq=200, stream="joints")
+    no_stream.stream = 0  # the enum's zero: not written; given below as 2^32 + joints
+    head = no_stream.SerializeToString() + b"\x18" + varint(2**32 + wire.STREAM_ENUM["joints"])
+    wide_stream = b"\x0a" + varint(len(head)) + head
+    extra = [  # after the episode's own joints, in rising seq
+        joints(100, wall_ns=edge),  # exactly at the edge: stored
+        joints(101, wall_ns=edge + 1),  # past it: future_timestamp
+        joints(102, wall_ns=0),  # not a stamp: header_mismatch
+        joints(103, wall_ns=-5),
+        wide_stream,  # seq 200: stored by the reference path (the compiled one leaves it there)
+        joints(2**32 + 7),  # the record's sequence is its low 32 bits, the seq is kept whole
+        joints(2**64 - 1),
+    ]
+    samples = samples_of(episode) + [(key("st-1", "joints"), enc("joints"), p) for p in extra]
+    states = []
+    for name, fn in LOOPS.items():
+        assert fn is not None, "services/ingest/batch_compiled.pyx is not built"
+        ingestor, _ = make(tmp_path / name, fn)
+        ingestor._wall_ns = lambda: now
+        ingestor.stored_walls = walls = []
+        ingestor.handle_samples([(k, zenoh.Encoding(e), p) for k, e, p in samples])
+        snap = ingestor.counters.snapshot()
+        seqs = ingestor.open_episodes[uid].streams["joints"]
+        states.append((snap.stations, snap.rejected, seqs.below, seqs.above, seqs.max_seen, sorted(walls)))
+        ingestor.shutdown()
+        records = salvage_chunks(next((tmp_path / name / "shards").glob("*/*.mcap*"))).messages
+        states.append(sorted((s, m.sequence, m.log_time, m.data) for s, m in records))
+    compiled, compiled_records, python, python_records = states
+    assert compiled == python and compiled_records == python_records
+    _, rejected, _, above, max_seen, walls = compiled
+    assert dict(rejected) == {"future_timestamp": 1, "header_mismatch": 2}  # the stamps 0 and -5
+    assert above == {100, 200, 2**32 + 7, 2**64 - 1} and max_seen == 2**64 - 1
+    assert edge in walls and not {0, -5, edge + 1} & set(walls)
+    sequences = {seq for s, seq, _, _ in compiled_records if s == "joints"}
+    assert {7, 2**32 - 1} <= sequences  # the records' sequences: the seqs' low 32 bits
+
+
+def test_a_failed_chunk_write_drops_the_episode_unacked_alike_on_both_loops(tmp_path: Path) -> None:
+    episode = build_episode("st-1", SMALL)
+    samples = [(k, zenoh.Encoding(e), p) for k, e, p in samples_of(episode)]
+    seen = []
+    for name, loop in LOOPS.items():
+        assert loop is not None, "services/ingest/batch_compiled.pyx is not built"
+        ingestor, net = make(tmp_path / name, loop, chunk_bytes=1024)
+        ingestor.handle_samples(samples[:1])  # the start event: the episode opens
+        dropped = ingestor._open[episode.uid]
+
+        def full_disk(batch) -> None:
+            raise OSError(28, "No space left on device")
+
+        dropped.writer._write_chunk = full_disk
+        ingestor.handle_samples(samples[1:])
+        snap = ingestor.counters.snapshot()
+        assert snap.events["write_errors"] == 1 and not net.acks
+        assert ingestor._open.get(episode.uid) is not dropped  # dropped; its later samples start anew
+        seen.append((snap.stations, snap.rejected, snap.events))
+        ingestor.shutdown()
+    assert seen[0] == seen[1]

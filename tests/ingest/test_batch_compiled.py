@@ -20,7 +20,7 @@ from services.common import wire
 from services.ingest import batch_compiled
 from services.ingest.mcap_records import MESSAGE_HEADER
 from services.ingest.validate import Envelope
-from tests.ingest.fake_master import stream_message
+from tests.ingest.fake_master import stream_message, varint
 
 
 def _header(**fields) -> header_pb2.Header:
@@ -58,16 +58,7 @@ def _check(payload: bytes) -> bool:
 
 
 def _len_field(number: int, body: bytes) -> bytes:
-    return _varint(number << 3 | 2) + _varint(len(body)) + body
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        out.append((n & 0x7F) | (0x80 if n > 0x7F else 0))
-        n >>= 7
-        if not n:
-            return bytes(out)
+    return varint(number << 3 | 2) + varint(len(body)) + body
 
 
 @pytest.mark.parametrize("stream", ["joints", "wrench", "gaze", "stereo"])
@@ -82,7 +73,7 @@ def test_oddly_written_but_valid_messages_are_read_right_or_left_to_upb() -> Non
     fields = [h[i:j] for i, j in zip(_starts(h), [*_starts(h)[1:], len(h)], strict=True)]
     taken = {
         "fields in reverse order": _len_field(1, b"".join(reversed(fields))),
-        "a field given twice (the last counts)": _len_field(1, h + _header(seq=99).SerializeToString()),
+        "numbers given twice (the last counts)": _len_field(1, h + b"\x20\x63\x18\x02\x30\x05"),
         "unknown fields around": b"\x10\x05"
         + _len_field(1, b"\x38\x01" + h + b"\x45\0\0\0\0")
         + b"\x19"
@@ -95,6 +86,9 @@ def test_oddly_written_but_valid_messages_are_read_right_or_left_to_upb() -> Non
     left = {
         "the header twice (protobuf merges them)": _len_field(1, h) + _len_field(1, b"\x20\x63"),
         "the seq as fixed64": _len_field(1, h + b"\x21" + bytes(8)),
+        "the station twice, the first not UTF-8 (upb checks both)": _len_field(1, b"\x0a\x01\xff" + h),
+        "the uid twice, the first not UTF-8": _len_field(1, b"\x12\x01\xff" + h),
+        "the station twice, both UTF-8": _len_field(1, b"\x0a\x01a" + h),
         "an unknown group": _len_field(1, h) + b"\x13\x08\x01\x14",
         "no header": b"\x10\x05",
         "an 11-byte varint": _len_field(1, h + b"\x20" + b"\x80" * 10 + b"\x00"),
