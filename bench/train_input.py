@@ -126,7 +126,7 @@ def main() -> None:
         # same code with whole epochs back to back).
         per_slice = len(batches) // SLICES * profile.batch_size
         for rep in range(reps):
-            cpu, seen = {"cache": 0.0, "memory": 0.0}, {"cache": 0, "memory": 0}
+            cpu, seen = {"cache": 0.0, "memory": 0.0}, {"cache": 0.0, "memory": 0.0}
             nets = {"cache": fresh(), "memory": fresh()}
             for k in range(SLICES):
                 lo = k * per_slice

@@ -34,7 +34,7 @@ from services.ingest.validate import HEADER_ONLY_STREAMS, PROTOBUF_MIME, Envelop
 
 try:
     from services.ingest import batch_compiled
-except ImportError:  # not built: no C compiler at install (pyproject.toml); the reference loop runs
+except ImportError:  # not built: no C compiler at install (setup.py); the reference loop runs
     batch_compiled = None
 
 if TYPE_CHECKING:

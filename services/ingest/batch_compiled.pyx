@@ -270,7 +270,7 @@ def handle_samples(self, samples):
                     stream = route[1]
                     seqs = ep.streams[stream]
                     seq = h.seq  # a Python int from here: it is stored
-                    message = None
+                    message = None  # decoded only for whole-message streams
                     if (
                         seq > seqs.max_seen
                         and ep.end_last_seq is None
@@ -280,9 +280,7 @@ def handle_samples(self, samples):
                         if route[6]:  # whole: decoded by upb, as the reference path does
                             try:
                                 message = route[5](payload)
-                            except DecodeError:
-                                message = None
-                            if message is None:
+                            except DecodeError:  # upb rejects it: the reference path says so
                                 self._flush_batch(done)
                                 self._one_live(key, str(encoding), payload)
                                 continue

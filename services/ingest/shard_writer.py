@@ -221,7 +221,8 @@ class ShardWriter:
 
     def add(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
         """Append a message of a data (non-image) channel: the hot path, one per received sample. Its
-        header is all the chunk's index needs (mcap_records.message_indexes reads them at encode)."""
+        header is all the chunk's index needs (mcap_records.message_indexes reads them at encode).
+        The ingest's compiled batch loop (batch_compiled.pyx) does the same inline: change both."""
         batch = self._data
         n = len(data)
         parts = batch.parts

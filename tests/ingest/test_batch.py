@@ -58,12 +58,16 @@ LOOPS = {
 }
 
 
-@pytest.fixture(params=list(LOOPS))
-def loop(request):
-    """Each form of the batch loop; the compiled one must be there (`make setup` builds it)."""
-    fn = LOOPS[request.param]
+def built(name: str):
+    """One form of the batch loop; the compiled one must be there (`make setup` builds it)."""
+    fn = LOOPS[name]
     assert fn is not None, "services/ingest/batch_compiled.pyx is not built: `make setup` builds it"
     return fn
+
+
+@pytest.fixture(params=list(LOOPS))
+def loop(request):
+    return built(request.param)
 
 
 def test_the_ingest_runs_the_compiled_loop_and_the_python_one_where_it_is_not_built() -> None:
@@ -99,9 +103,8 @@ def test_a_drain_takes_what_the_channel_holds_up_to_its_limits(drain) -> None:
         first, nbytes, full = drain(subscriber.try_recv, 10, 1 << 20)  # cut by the count
         assert (len(first), nbytes, full) == (10, sum(len(p) for *_, p in sent[:10]), True)
         got += first
-        second, nbytes, full = drain(
-            subscriber.try_recv, 100, 300
-        )  # by the bytes: the sample that passes them is in
+        # cut by the bytes: the sample that passes them is in
+        second, nbytes, full = drain(subscriber.try_recv, 100, 300)
         assert full and nbytes >= 300 and nbytes - len(second[-1][2]) < 300
         got += second
         rest, _, full = drain(subscriber.try_recv, 100, 1 << 20)  # the rest: the channel ran dry
@@ -393,8 +396,8 @@ def test_both_loops_store_and_reject_edge_values_alike(tmp_path: Path) -> None:
     ]
     samples = samples_of(episode) + [(key("st-1", "joints"), enc("joints"), p) for p in extra]
     states = []
-    for name, fn in LOOPS.items():
-        assert fn is not None, "services/ingest/batch_compiled.pyx is not built"
+    for name in LOOPS:
+        fn = built(name)
         ingestor, _ = make(tmp_path / name, fn)
         ingestor._wall_ns = lambda: now
         ingestor.stored_walls = walls = []
@@ -419,8 +422,8 @@ def test_a_failed_chunk_write_drops_the_episode_unacked_alike_on_both_loops(tmp_
     episode = build_episode("st-1", SMALL)
     samples = [(k, zenoh.Encoding(e), p) for k, e, p in samples_of(episode)]
     seen = []
-    for name, loop in LOOPS.items():
-        assert loop is not None, "services/ingest/batch_compiled.pyx is not built"
+    for name in LOOPS:
+        loop = built(name)
         ingestor, net = make(tmp_path / name, loop, chunk_bytes=1024)
         ingestor.handle_samples(samples[:1])  # the start event: the episode opens
         dropped = ingestor._open[episode.uid]
