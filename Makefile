@@ -17,7 +17,7 @@ export RERUN_ANALYTICS := false
 
 setup: $(INSTALLED) $(GENERATED)
 
-$(INSTALLED): pyproject.toml setup.py services/ingest/batch_compiled.pyx
+$(INSTALLED): pyproject.toml setup.py $(wildcard services/ingest/*.pyx services/ingest/*.pxd)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet -e '.[dev]'
 	$(VENV)/bin/rerun analytics disable >/dev/null 2>&1 || true

@@ -10,8 +10,10 @@ the last shard is durable.
 Baseline: the shard files it produced, read into memory first, written again with plain 1 MiB `write`s
 + fsync + close, one file per shard, into the same directory. The rate is shard bytes per second; runs
 alternate so both see the same load. CPU is measured per thread (the writing thread, the shard I/O
-threads, the commit threads). The same writer also runs with every stage on the writing thread, for
-context (how much its threads buy); the profile runs that way too, so one cProfile sees all of it.
+threads, the commit threads). For context, the same writer also runs with every stage on the writing
+thread (how much its threads buy; the profile runs that way too, so one cProfile sees all of it), and
+with its open chunks in Python (mcap_records.Batch, the reference of the compiled framing: what compiling
+bought).
 """
 
 from __future__ import annotations
@@ -77,6 +79,19 @@ class _InlinePool:
 
     def submit(self, task) -> None:
         task()
+
+
+@contextlib.contextmanager
+def _python_framing():
+    """The shard writer with the reference (Python) open chunk instead of the compiled one."""
+    from services.ingest import mcap_records, shard_writer
+
+    saved = shard_writer.Batch
+    shard_writer.Batch = mcap_records.Batch
+    try:
+        yield
+    finally:
+        shard_writer.Batch = saved
 
 
 @contextlib.contextmanager
@@ -165,6 +180,7 @@ def main() -> None:
     root = args.work / "disk"
     mcap_t, plain_t, shard_bytes, writer_cpu, io_cpu, commit_cpu = [], [], 0, [], [], []
     one_t, one_cpu = [], []  # the same writer with every stage on the writing thread
+    py_t = []  # the same writer with the Python framing
     _io_cpu_s()  # starts the I/O threads outside the timing
     for r in range(reps):
         c0, io0, p0 = time.thread_time(), _io_cpu_s(), time.process_time()
@@ -176,6 +192,11 @@ def main() -> None:
         shard_bytes = sum(len(b) for b in blobs)
         mcap_t.append(dt)
         plain_t.append(write_plain(root / f"plain{r}", blobs))
+        for p in paths:
+            p.unlink()
+        with _python_framing():
+            dt, paths = write_mcap(root / f"py{r}", episodes, chunk)
+            py_t.append(dt)
         for p in paths:
             p.unlink()
         with _inline_io():
@@ -198,15 +219,19 @@ def main() -> None:
         0.80,
     )
     report.add(rate_row)
-    one_vs_threads = statistics.median(m / o for m, o in zip(mcap_t, one_t, strict=True))  # rate ratio
+
+    def context_row(what: str, times: list[float], against: str) -> Row:
+        """The same shards written another way: its rate against the writer's, paired run by run."""
+        ratio = statistics.median(m / t for m, t in zip(mcap_t, times, strict=True))  # rate ratio
+        rate = shard_bytes / sorted(times)[reps // 2] / 1e6
+        return Row(what, rate, "MB/s", shard_bytes / sorted(mcap_t)[reps // 2] / 1e6, against, ratio)
+
+    report.add(context_row("the same writer with every stage on one thread (context)", one_t, "its threads"))
     report.add(
-        Row(
-            "the same writer with every stage on one thread (context)",
-            shard_bytes / sorted(one_t)[reps // 2] / 1e6,
-            "MB/s",
-            shard_bytes / sorted(mcap_t)[reps // 2] / 1e6,
-            "its threads",
-            one_vs_threads,
+        context_row(
+            "the same writer framing its chunks in Python (context)",
+            py_t,
+            "compiled (mcap_records_compiled.pyx)",
         )
     )
     report.add(Row("payload rate through the writer", payload / mcap_s / 1e6, "MB/s of received bytes"))
@@ -261,8 +286,9 @@ def main() -> None:
         f"With every stage on the writing thread (no I/O or commit threads) the same shards took "
         f"{one_s:.3f} s for {one_c:.3f} s of CPU, against {mcap_s:.3f} s for {w_cpu + i_cpu + c_cpu:.3f} s "
         "threaded: the threads overlap C work (CRC32, zstd, SHA-256, writes, fsync) that releases the GIL, "
-        "but each has to take the GIL back after every such call, so the Python of every stage (the framing "
-        "per message on the writing thread, the joins and the index records per chunk) runs one at a time."
+        "but each has to take the GIL back after every such call, so the Python of every stage (a call per "
+        "message and the stereo frames' split on the writing thread, the bookkeeping per chunk) runs one at "
+        "a time."
     )
     plain_rates = [shard_bytes / t / 1e6 for t in plain_t]
     report.note(

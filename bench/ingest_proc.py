@@ -19,7 +19,8 @@ Nothing of the ingest is replaced; a few methods are wrapped to observe them:
                with nothing of Python hooked
 
     --python-loop
-               the drain and the batch loop in Python (batch.py's reference) instead of compiled
+               the drain, the batch loop and the shard framing in Python (the references in batch.py
+               and mcap_records.py) instead of compiled
 
 Always: CPU time, run delay and context switches per thread (/proc/self/task/*/stat, schedstat, status;
 Zenoh's Rust threads have names, the Python threads — writer, shard I/O, commit — are told apart by their
@@ -48,7 +49,7 @@ from pathlib import Path
 from bench import native_profile
 from bench.common import short_func
 from services.common.config import CommonConfig, ServiceConfig, ZenohSettings
-from services.ingest import batch
+from services.ingest import batch, mcap_records, shard_writer
 from services.ingest import commit as commit_module
 from services.ingest import ingestor as ingestor_module
 from services.ingest import service as service_module
@@ -174,9 +175,10 @@ def main() -> None:
     p.add_argument("--python-loop", action="store_true")
     args = p.parse_args()
     logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.python_loop:  # both loops batch.py has compiled: the samples' drain and their handling
+    if args.python_loop:  # what is compiled: the samples' drain, their handling, the chunks' framing
         Ingestor.handle_samples = Ingestor.handle_samples_reference
         service_module.drain = batch.drain_reference
+        shard_writer.Batch = mcap_records.Batch
 
     latency = array("q")
     commits: list[float] = []

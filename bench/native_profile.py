@@ -27,6 +27,7 @@ FREQUENCY_HZ = 999  # not a multiple of the kernel's tick, so samples do not loc
 # Shared object (its file name) → the component it stands for, by substring, first match wins.
 GROUPS = (
     ("batch_compiled", "the compiled drain and batch loop (services/ingest/batch_compiled.pyx)"),
+    ("mcap_records_compiled", "the compiled chunk framing (services/ingest/mcap_records_compiled.pyx)"),
     ("libpython", "Python interpreter and objects (libpython)"),
     ("_message", "protobuf decode and fields (upb, C)"),
     ("zenoh", "Zenoh bindings (try_recv, to_bytes, key, encoding)"),

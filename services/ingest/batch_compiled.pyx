@@ -20,8 +20,8 @@ for every comparison. Here:
   every copy's UTF-8); a known field with another wire type; groups; a bad varint or length; an
   episode uid that is not UTF-8. So the fast path can only be stricter than upb, never looser.
 - Stereo frames, whose JPEGs the shard writer takes apart, are still decoded whole by upb.
-- The MCAP Message record header is written into its bytes here, and the record appended to the
-  writer's open batch as ShardWriter.add does (shard_writer.py; the tests compare the shards).
+- The record goes into the writer's open data batch through the compiled batch's C method
+  (mcap_records_compiled.pyx), with no Python call or object in between.
 - Stamps are compared as C integers; Python ints are made only for what is stored.
 """
 
@@ -32,14 +32,10 @@ from libc.string cimport memcmp
 
 from google.protobuf.message import DecodeError
 
-from services.ingest.mcap_records import MESSAGE_FIXED, MESSAGE_HEADER
+from services.ingest.mcap_records_compiled cimport Batch
 
-cdef Py_ssize_t RECORD_HEAD = MESSAGE_HEADER.size  # opcode u8, length u64, channel u16, sequence u32, 2 × u64
-cdef uint64_t RECORD_FIXED = MESSAGE_FIXED
-cdef uint8_t OPCODE_MESSAGE = 0x05
 cdef uint64_t MAX_TAG = 0xFFFFFFFF  # upb: a tag is a 32-bit varint
 INT64_MAX = (1 << 63) - 1
-assert RECORD_HEAD == 31 and MESSAGE_HEADER.format == "<BQHIQQ", "keep _record_head in step with MESSAGE_HEADER"
 
 
 cdef struct Head:  # m2r.v1.Header as it lies in the payload (strings point into it)
@@ -179,30 +175,6 @@ cdef bint _read_envelope(const uint8_t *p, const uint8_t *end, Head *h) noexcept
     return found
 
 
-cdef inline void _le(char *at, uint64_t v, int nbytes) noexcept nogil:
-    cdef int i
-    for i in range(nbytes):
-        at[i] = <char>((v >> (8 * i)) & 0xFF)
-
-
-cdef bytes _record_head(uint16_t channel, uint32_t sequence, uint64_t log_time, Py_ssize_t n):
-    """MESSAGE_HEADER.pack(opcode MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)."""
-    cdef bytes head = PyBytes_FromStringAndSize(NULL, RECORD_HEAD)
-    cdef char *at = PyBytes_AS_STRING(head)
-    at[0] = <char>OPCODE_MESSAGE
-    _le(at + 1, RECORD_FIXED + <uint64_t>n, 8)
-    _le(at + 9, channel, 2)
-    _le(at + 11, sequence, 4)
-    _le(at + 15, log_time, 8)
-    _le(at + 23, log_time, 8)
-    return head
-
-
-def record_head(channel, sequence, log_time, n):
-    """_record_head, for the tests that hold it to MESSAGE_HEADER."""
-    return _record_head(channel, sequence, log_time, n)
-
-
 def read_header(bytes payload not None):
     """The header fields this reader takes from a stream message, or None where it leaves it to upb
     (station, episode_uid, stream, seq, capture_mono_ns, capture_wall_ns); for the tests."""
@@ -288,14 +260,12 @@ def handle_samples(self, samples):
                         try:
                             if message is not None:
                                 writer.write(stream, payload, message, seq, h.wall)
-                            else:  # ShardWriter.add, inlined: the record into the open data batch
+                            else:  # ShardWriter.add: the record into the open data batch
                                 batch = writer._data
-                                parts = batch.parts
-                                parts.append(_record_head(route[3], <uint32_t>h.seq, <uint64_t>h.wall, n))
-                                parts.append(payload)
-                                batch.size += RECORD_HEAD + n
-                                if batch.size >= writer._chunk_bytes:
-                                    writer._write_chunk(batch)
+                                if type(batch) is Batch:  # compiled (always, unless a test swaps it)
+                                    (<Batch>batch).add_bytes(route[3], <uint32_t>h.seq, <uint64_t>h.wall, payload)
+                                else:
+                                    batch.add(route[3], <uint32_t>h.seq, <uint64_t>h.wall, payload)
                         except OSError as e:
                             self._flush_batch(done)
                             self._write_failed(op, e)

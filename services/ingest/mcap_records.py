@@ -25,7 +25,7 @@ records. The data section's CRC in DataEnd is 0 ("not computed", as mcap's Write
 it would be a third pass over every byte after the chunk CRCs and the SHA-256, which covers the whole
 file and which `m2r shards verify` checks against the catalog.
 
-Compression: zstd (level -1) for data chunks, none for JPEG chunks. Messages are batched by kind, image
+Compression: zstd (level -5) for data chunks, none for JPEG chunks. Messages are batched by kind, image
 messages (/stereo and the two foxglove channels) apart from the rest, and a batch becomes one chunk when
 its records reach `chunk_bytes` (a stereo frame's three records always in one chunk), so every chunk holds
 one kind.
@@ -43,7 +43,10 @@ foxglove.CompressedImage messages are serialized around the JPEG bytes (`foxglov
 against protobuf's own serialization) instead of copying them into a new message.
 
 Nothing here touches a file: shard_writer.py fills the `Batch`es, hands each closed one to its I/O
-threads as a `ChunkJob`, and appends what `ChunkJob.encode` made.
+threads as a `ChunkJob`, and appends what `ChunkJob.encode` made. `Batch` here is the reference form;
+mcap_records_compiled.pyx is the same contract compiled (the same bytes, tested byte for byte), which
+frames each record into one reused buffer and indexes it in C, for half the shard writer's CPU
+(docs/benchmarks.md §3).
 """
 
 from __future__ import annotations
@@ -94,11 +97,14 @@ STREAM_CHANNEL: dict[str, int] = {s: CHANNEL_IDS[t] for s, t in STREAM_TOPICS.it
 IMAGE_CHANNELS: frozenset[int] = frozenset(
     {CHANNEL_IDS["/stereo"], *(CHANNEL_IDS[t] for t in EYE_TOPICS.values())}
 )
-ZSTD_LEVEL = -1  # a fast level: ~1.4x level 1's speed on these chunks for 3 % more bytes (measured)
+# A fast level: on the recorded episode's data chunks zstd -5 compresses 1.6x as fast as -1 (0.62 of the
+# bytes against 0.55); whole shards are 2.8 % larger and written 12 % faster (measured side by side).
+ZSTD_LEVEL = -5
 
 # Message record: opcode, record length, channel id, sequence, log_time, publish_time; then the data.
 MESSAGE_HEADER = struct.Struct("<BQHIQQ")
 MESSAGE_FIXED = MESSAGE_HEADER.size - 9  # the record length counts what follows opcode + length
+_MESSAGE = int(Opcode.MESSAGE)  # struct packs a plain int in half the time of the IntEnum member
 NO_TIME = 1 << 64
 
 
@@ -292,22 +298,82 @@ def closing_records(
 
 
 class Batch:
-    """The records of the chunk being filled, for one codec: Message records only, each its header (packed
-    with MESSAGE_HEADER) followed by its data in one or more parts. Everything the chunk's index needs is
-    in those headers (message_indexes), so adding a message is two appends."""
+    """The chunk being filled, for one codec: Message records only. This is the reference form (the
+    compiled one, mcap_records_compiled.Batch, frames into one reused buffer; shard_writer.py takes it
+    where it is built): each record is kept as its header (packed with MESSAGE_HEADER) followed by its
+    data in one or more parts, and everything the chunk's index needs is in those headers
+    (message_indexes), so adding a message is two appends.
 
-    __slots__ = ("_multipart", "heads", "parts", "size")
+    `add` calls `on_full(batch)` once the records reach `limit` bytes; `add_parts` does not (the caller
+    closes the chunk after a whole stereo frame). `take` hands the records over as the closed chunk
+    (`JoinedRecords`) and starts an empty batch."""
 
-    def __init__(self, *, multipart: bool = False) -> None:
-        self._multipart = multipart
-        self.reset()
+    __slots__ = ("_multipart", "heads", "limit", "on_full", "parts", "size")
 
-    def reset(self) -> None:
+    def __init__(self, limit: int, on_full, *, multipart: bool = False) -> None:
+        self.limit, self.on_full, self._multipart = limit, on_full, multipart
+        self._reset()
+
+    def _reset(self) -> None:
         self.parts: list[bytes] = []
         # Where the headers are in parts: None when every message's data is one part (parts alternate
-        # header, data); else the index in parts of each header, appended by whoever adds a message.
+        # header, data); else the index in parts of each header.
         self.heads: list[int] | None = [] if self._multipart else None
         self.size = 0  # bytes of the records so far
+
+    def add(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
+        if self.heads is not None:
+            self.add_parts(channel, sequence, log_time, (data,))
+        else:
+            parts = self.parts
+            parts.append(
+                MESSAGE_HEADER.pack(
+                    _MESSAGE, MESSAGE_FIXED + len(data), channel, sequence, log_time, log_time
+                )
+            )
+            parts.append(data)
+            self.size += MESSAGE_HEADER.size + len(data)
+        if self.size >= self.limit:
+            self.on_full(self)
+
+    def add_parts(self, channel: int, sequence: int, log_time: int, parts: tuple[bytes, ...]) -> None:
+        if self.heads is None:
+            raise TypeError("add_parts needs a Batch(multipart=True)")
+        n = sum(len(d) for d in parts)
+        self.heads.append(len(self.parts))
+        self.parts.append(
+            MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
+        )
+        self.parts += parts
+        self.size += MESSAGE_HEADER.size + n
+
+    @property
+    def messages(self) -> int:
+        return len(self.parts) // 2 if self.heads is None else len(self.heads)
+
+    def take(self) -> JoinedRecords:
+        taken = JoinedRecords(self.parts, self.heads)
+        self._reset()
+        return taken
+
+
+class JoinedRecords:
+    """A closed chunk of the reference Batch: its records joined when it is encoded."""
+
+    __slots__ = ("heads", "parts")
+
+    def __init__(self, parts: list[bytes], heads: list[int] | None) -> None:
+        self.parts, self.heads = parts, heads
+
+    def records(self) -> bytes:
+        return b"".join(self.parts)
+
+    def indexing(self) -> ChunkIndexing:
+        heads = self.parts[0::2] if self.heads is None else [self.parts[i] for i in self.heads]
+        return message_indexes(b"".join(heads))
+
+    def release(self) -> None:
+        self.parts = self.heads = None
 
 
 _compressors = threading.local()
@@ -317,13 +383,13 @@ class ChunkJob:
     """A closed batch on its way to the file: encoded on any I/O thread, then appended in order."""
 
     __slots__ = (
-        "compress", "compression", "count", "counts", "data", "end", "head", "heads", "indexes", "number",
-        "parts", "size", "start",
+        "closed", "compress", "compression", "count", "counts", "data", "end", "head", "indexes", "number",
+        "size", "start",
     )  # fmt: skip
 
-    def __init__(self, number: int, compress: bool, batch: Batch) -> None:
+    def __init__(self, number: int, compress: bool, closed) -> None:
         self.number, self.compress = number, compress
-        self.parts, self.heads = batch.parts, batch.heads  # reset() gives the batch new lists
+        self.closed = closed  # Batch.take()'s result: JoinedRecords or mcap_records_compiled.Records
 
     def encode(self) -> None:
         """The Chunk record's header and records, and its MessageIndex records (no file position needed).
@@ -331,9 +397,8 @@ class ChunkJob:
         Few, large C calls: crc32, compress and (later) the write and the hash each release the GIL,
         and taking it back can wait for the thread adding messages.
         """
-        parts, heads = self.parts, self.heads
-        records = b"".join(parts)
-        indexing = message_indexes(b"".join(parts[0::2] if heads is None else [parts[i] for i in heads]))
+        records = self.closed.records()
+        indexing = self.closed.indexing()
         if indexing.size != len(records):  # a header whose length is not its record's: a bug, not data
             raise RuntimeError(f"chunk records are {len(records)} bytes, their headers say {indexing.size}")
         crc = zlib.crc32(records)
@@ -342,12 +407,21 @@ class ChunkJob:
             if zstd is None:  # a compressor is not safe to share between threads
                 zstd = _compressors.zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
             self.compression, self.data = "zstd", zstd.compress(records)
+            del records
+            self.release()  # compressed: the records' buffer is free already
         else:
             self.compression, self.data = "", records
-        self.size = len(records)
+        self.size = indexing.size
         self.indexes, self.counts = indexing.indexes, indexing.counts
         self.count, self.start, self.end = indexing.count, indexing.start, indexing.end
         self.head = chunk_header(
             self.start, self.end, self.size, crc, self.compression.encode(), len(self.data)
         )
-        self.parts = self.heads = None
+
+    def release(self) -> None:
+        """Once the chunk is written (or compressed): the batch's buffer may be reused."""
+        if self.closed is not None:
+            closed, self.closed = self.closed, None
+            if getattr(self, "data", None) is closed:
+                self.data = None
+            closed.release()

@@ -42,6 +42,7 @@ from services.common.errors import M2RError
 from services.common.keys import FleetKeys, KeySpaceError, check_name
 from services.common.paths import m2r_home
 from services.common.session import DEMO_CONGESTION, SessionError, open_session
+from services.ingest import mcap_records, shard_writer
 from services.ingest.batch import drain
 from services.ingest.counters import Counters
 from services.ingest.inbox import Inbox
@@ -183,10 +184,11 @@ class IngestService:
             self.stop()
             raise
         log.info("ingest %s: fleet %r, data under %s", self.ingest_id, self.cfg.common.fleet, self.home)
-        if not Ingestor.compiled:
+        if not Ingestor.compiled or shard_writer.Batch is mcap_records.Batch:
             log.info(
-                "the ingest's compiled sample loop is not built (no C compiler at install): the same rules "
-                "run in Python, about half as fast a message (services/ingest/batch.py)"
+                "the ingest's compiled sample loop or shard framing is not built (no C compiler at "
+                "install): the same rules run in Python, about half as fast a message "
+                "(services/ingest/batch.py, mcap_records.py)"
             )
         if self.settings.max_payload_bytes > self.cfg.common.zenoh.max_message_bytes:
             log.warning(

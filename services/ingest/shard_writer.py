@@ -3,11 +3,12 @@
 What goes into the file — the channel layout, the records, the chunks and their codecs — is
 mcap_records.py; this module decides when and where those bytes are written.
 
-Threads: the caller only frames records; closed batches go to the shard I/O threads (see IO_THREADS),
-which compress, checksum, hash and append them, so that work (C code that releases the GIL) runs beside
-the thread adding messages. Each chunk is one unbuffered write, and its disk write is started at once
-(`sync_file_range`), so the device works while the episode is recorded and the fsync at commit waits
-for the tail only.
+Threads: the caller only frames records, into the open chunk's `Batch` (compiled where it is built,
+mcap_records_compiled.pyx: the records framed straight into one reused buffer); closed batches go to
+the shard I/O threads (see IO_THREADS), which compress, checksum, hash and append them, so that work
+(C code that releases the GIL) runs beside the thread adding messages. Each chunk is one unbuffered
+write, and its disk write is started at once (`sync_file_range`), so the device works while the episode
+is recorded and the fsync at commit waits for the tail only.
 
 Crash safety: the file is written as `<uid>.mcap.partial`; a killed process leaves every chunk already
 handed to the OS; `finish` writes the metadata and summary, fsyncs, renames to `<uid>.mcap` and fsyncs
@@ -31,17 +32,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from google.protobuf.message import Message
-from mcap.opcode import Opcode
 from mcap.records import ChunkIndex, Statistics
 
+from services.ingest import mcap_records
 from services.ingest.mcap_records import (
     CHANNEL_IDS,
     EYE_TOPICS,
-    MESSAGE_FIXED,
-    MESSAGE_HEADER,
     NO_TIME,
     STREAM_CHANNEL,
-    Batch,
     ChunkJob,
     closing_records,
     foxglove_image_parts,
@@ -51,8 +49,18 @@ from services.ingest.mcap_records import (
 
 log = logging.getLogger("m2r.ingest")
 
-_MESSAGE = int(Opcode.MESSAGE)  # struct packs a plain int in half the time of the IntEnum member
-_HEADER_SIZE = MESSAGE_HEADER.size
+
+def _compiled_batch():
+    """mcap_records_compiled.Batch where it is built (setup.py), else None: the reference Batch runs."""
+    try:
+        from services.ingest.mcap_records_compiled import Batch as compiled
+    except ImportError:
+        return None
+    return compiled
+
+
+# The open chunks' form: the compiled one (the same bytes, framed into one reused buffer) where built.
+Batch = _compiled_batch() or mcap_records.Batch
 PARTIAL_SUFFIX = ".mcap.partial"
 FINAL_SUFFIX = ".mcap"
 
@@ -171,8 +179,13 @@ class ShardWriter:
         self._file = open(path, "wb", buffering=0)  # noqa: SIM115 - closed in finish()/close()
         self._sha256 = hashlib.sha256()
         self._pos = 0
-        self._data = Batch()  # data messages: zstd chunks
-        self._images = Batch(multipart=True)  # JPEG-carrying messages: uncompressed chunks
+        self._data = Batch(chunk_bytes, self._write_chunk)  # data messages: zstd chunks
+        # JPEG-carrying messages: uncompressed chunks, closed after a whole frame (see write)
+        self._images = Batch(chunk_bytes, self._write_chunk, multipart=True)
+        # Append a message of a data (non-image) channel: (channel, sequence, log_time, data). The hot
+        # path, one per received sample; the batch closes the chunk at chunk_bytes. The ingest's compiled
+        # loop (batch_compiled.pyx) calls the compiled batch's C method directly.
+        self.add = self._data.add
         self._chunk_indexes: list[ChunkIndex] = []
         self._channel_counts: dict[int, int] = {}
         self._message_count = 0
@@ -213,44 +226,19 @@ class ShardWriter:
                 image = foxglove_image_parts(jpeg, camera.frame_id, capture_wall_ns)
                 eyes.append((CHANNEL_IDS[topic], image))
         rest = stereo_without_jpegs(message) if eyes else payload
-        self._add(images, CHANNEL_IDS["/stereo"], sequence, capture_wall_ns, rest)
+        images.add_parts(CHANNEL_IDS["/stereo"], sequence, capture_wall_ns, (rest,))
         for channel, image in eyes:
-            self._add(images, channel, sequence, capture_wall_ns, *image)
+            images.add_parts(channel, sequence, capture_wall_ns, image)
         if images.size >= self._chunk_bytes:  # after the whole frame: its records share one chunk
             self._write_chunk(images)
 
-    def add(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
-        """Append a message of a data (non-image) channel: the hot path, one per received sample. Its
-        header is all the chunk's index needs (mcap_records.message_indexes reads them at encode).
-        The ingest's compiled batch loop (batch_compiled.pyx) does the same inline: change both."""
-        batch = self._data
-        n = len(data)
-        parts = batch.parts
-        parts.append(MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time))
-        parts.append(data)
-        batch.size += _HEADER_SIZE + n
-        if batch.size >= self._chunk_bytes:
-            self._write_chunk(batch)
-
-    def _add(self, batch: Batch, channel: int, sequence: int, log_time: int, *data: bytes) -> None:
-        """Append a message whose data is the concatenation of `data` (kept as parts: no copy) to a
-        multipart batch; the caller closes the chunk."""
-        n = sum(len(d) for d in data)
-        batch.heads.append(len(batch.parts))
-        batch.parts.append(
-            MESSAGE_HEADER.pack(_MESSAGE, MESSAGE_FIXED + n, channel, sequence, log_time, log_time)
-        )
-        batch.parts += data
-        batch.size += _HEADER_SIZE + n
-
-    def _write_chunk(self, batch: Batch) -> None:
-        """Hand the batch to the I/O threads as the next chunk; start a new batch."""
-        if not batch.parts:
+    def _write_chunk(self, batch) -> None:
+        """Hand the batch's records to the I/O threads as the next chunk; the batch starts empty."""
+        if not batch.messages:
             return
         self._raise_error()
-        job = ChunkJob(self._jobs_submitted, batch is self._data, batch)
+        job = ChunkJob(self._jobs_submitted, batch is self._data, batch.take())
         self._jobs_submitted += 1
-        batch.reset()
         _io_slots.acquire()
         with self._jobs_cond:
             self._jobs_pending += 1
@@ -287,6 +275,7 @@ class ShardWriter:
             try:
                 if self._error is None:
                     self._append_chunk(job)
+                job.release()
             except BaseException as e:
                 self._error = e
             finally:
@@ -351,13 +340,13 @@ class ShardWriter:
             self._prepare(job)
         self._wait()
         for batch in (self._data, self._images):
-            if batch.parts:
-                job = ChunkJob(self._jobs_submitted, batch is self._data, batch)
-                batch.reset()
+            if batch.messages:
+                job = ChunkJob(self._jobs_submitted, batch is self._data, batch.take())
                 self._jobs_submitted += 1
                 self._jobs_written += 1
                 job.encode()
                 self._append_chunk(job)
+                job.release()
 
     def _write(self, *buffers: bytes) -> None:
         """Append `buffers` to the file, hashing them on the way."""

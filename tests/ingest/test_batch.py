@@ -431,7 +431,7 @@ def test_a_failed_chunk_write_drops_the_episode_unacked_alike_on_both_loops(tmp_
         def full_disk(batch) -> None:
             raise OSError(28, "No space left on device")
 
-        dropped.writer._write_chunk = full_disk
+        dropped.writer._write_chunk = dropped.writer._data.on_full = full_disk  # stereo frames', data's
         ingestor.handle_samples(samples[1:])
         snap = ingestor.counters.snapshot()
         assert snap.events["write_errors"] == 1 and not net.acks

@@ -1,4 +1,4 @@
-"""The compiled batch loop's wire reader and record framing, held to upb and to MESSAGE_HEADER.
+"""The compiled batch loop's wire reader, held to upb.
 
 The reader may leave a message to upb (the reference path) whenever it likes; what it must never do is
 take a message upb would reject, or read a header field differently. These tests check exactly that,
@@ -18,7 +18,6 @@ from hypothesis import strategies as st
 from m2r.v1 import header_pb2
 from services.common import wire
 from services.ingest import batch_compiled
-from services.ingest.mcap_records import MESSAGE_HEADER
 from services.ingest.validate import Envelope
 from tests.ingest.fake_master import stream_message, varint
 
@@ -138,11 +137,3 @@ def test_damaged_messages_are_never_taken_where_upb_rejects_them(data) -> None:
 @given(st.binary(max_size=64))
 def test_random_bytes_are_never_taken_where_upb_rejects_them(payload: bytes) -> None:
     _check(payload)
-
-
-@given(
-    st.integers(0, 2**16 - 1), st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1), st.integers(0, 1 << 30)
-)
-def test_the_record_header_is_what_mcap_records_packs(channel, sequence, log_time, n) -> None:
-    want = MESSAGE_HEADER.pack(5, MESSAGE_HEADER.size - 9 + n, channel, sequence, log_time, log_time)
-    assert batch_compiled.record_head(channel, sequence, log_time, n) == want

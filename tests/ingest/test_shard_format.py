@@ -2,6 +2,8 @@
 
 ShardWriter packs the per-message records (Message, MessageIndex) and the Chunk header itself (see
 services/ingest/mcap_records.py); everything here is read back with mcap's library, never with our code.
+Every test runs on both forms of the open chunk: the compiled Batch (mcap_records_compiled.pyx) and the
+reference one (mcap_records.Batch); tests/ingest/test_mcap_records_compiled.py holds them to each other.
 """
 
 from __future__ import annotations
@@ -23,15 +25,15 @@ from mcap.writer import CompressionType, Writer
 
 from foxglove.CompressedImage_pb2 import CompressedImage
 from m2r.v1.stereo_pb2 import StereoFrame
-from services.ingest import shard_writer
+from services.ingest import mcap_records, shard_writer
 from services.ingest.mcap_records import (
     CHANNEL_IDS,
     IMAGE_CHANNELS,
     MESSAGE_FIXED,
     MESSAGE_HEADER,
     STREAM_OF_CHANNEL,
-    Batch,
     ChunkJob,
+    JoinedRecords,
     foxglove_image_parts,
     message_indexes,
     put_back_jpegs,
@@ -41,6 +43,16 @@ from services.ingest.validate import validate_stored
 from tests.ingest.fake_master import FakeEpisode, build_episode
 
 COUNTS = {"joints": 120, "wrench": 400, "gaze": 150, "stereo": 12}
+BATCHES = {"compiled": shard_writer._compiled_batch(), "python": mcap_records.Batch}
+
+
+@pytest.fixture(autouse=True, params=list(BATCHES))
+def batch_form(request, monkeypatch):
+    """The open chunk's form the ShardWriters of a test use; the compiled one must be built."""
+    form = BATCHES[request.param]
+    assert form is not None, "services/ingest/mcap_records_compiled.pyx is not built: `make setup` builds it"
+    monkeypatch.setattr(shard_writer, "Batch", form)
+    return request.param
 
 
 def write(path: Path, episode: FakeEpisode, chunk_bytes: int = 4096, order=None) -> ShardWriter:
@@ -310,8 +322,6 @@ def test_a_chunk_whose_headers_do_not_add_up_is_refused() -> None:
         message_indexes(b"\x06" + head[1:])
     with pytest.raises(ValueError, match="Message record headers"):
         message_indexes(b"")
-    batch = Batch()
-    batch.parts += [head, b"abcd"]  # one byte more than the header says
-    job = ChunkJob(0, True, batch)
+    job = ChunkJob(0, True, JoinedRecords([head, b"abcd"], None))  # one byte more than the header says
     with pytest.raises(RuntimeError, match="headers say"):
         job.encode()
