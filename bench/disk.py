@@ -33,6 +33,8 @@ from bench.common import Report, Row, Table, bench_args, finish, paired_row
 from bench.ingest_proc import group_of
 from bench.template import Replayer, Template, ensure
 
+TARGET = 0.80  # of the plain write's rate
+
 
 def _messages(rep: Replayer, episodes: int):
     """Each episode's messages as the writer gets them: (True, (channel, seq32, wall, payload)) for data
@@ -142,6 +144,41 @@ def write_mcap(
     return dt, [s.path for s in shards]
 
 
+def c_work(blobs: list[bytes]) -> dict[str, float]:
+    """CPU seconds, on one thread, of the C work every shard's bytes need whoever frames them: the
+    SHA-256 of each file, the CRC32 of each chunk's records, the zstd of each compressed chunk's records
+    (at the writer's level). The chunks are read back from the shards with mcap's reader."""
+    import hashlib
+    import io
+    import zlib
+
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from services.ingest.mcap_records import ZSTD_LEVEL
+
+    chunks = []  # (compressed?, the records)
+    for blob in blobs:
+        for record in StreamReader(io.BytesIO(blob), emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                z = record.compression == "zstd"
+                chunks.append((z, zstandard.decompress(record.data) if z else record.data))
+    zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+    t0 = time.thread_time()
+    for blob in blobs:
+        hashlib.sha256(blob).digest()
+    t1 = time.thread_time()
+    for _, records in chunks:
+        zlib.crc32(records)
+    t2 = time.thread_time()
+    for z, records in chunks:
+        if z:
+            zstd.compress(records)
+    t3 = time.thread_time()
+    return {"SHA-256": t1 - t0, "CRC32": t2 - t1, "zstd": t3 - t2}
+
+
 def write_plain(directory: Path, blobs: list[bytes], block: int = 1 << 20) -> float:
     directory.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -180,6 +217,7 @@ def main() -> None:
     root = args.work / "disk"
     mcap_t, plain_t, shard_bytes, writer_cpu, io_cpu, commit_cpu = [], [], 0, [], [], []
     one_t, one_cpu = [], []  # the same writer with every stage on the writing thread
+    floors, plain_cpu = [], []  # c_work of each run's shards; the plain write's CPU (its syscalls)
     py_t = []  # the same writer with the Python framing
     _io_cpu_s()  # starts the I/O threads outside the timing
     for r in range(reps):
@@ -191,7 +229,10 @@ def main() -> None:
         blobs = [p.read_bytes() for p in paths]
         shard_bytes = sum(len(b) for b in blobs)
         mcap_t.append(dt)
+        c0 = time.thread_time()
         plain_t.append(write_plain(root / f"plain{r}", blobs))
+        plain_cpu.append(time.thread_time() - c0)
+        floors.append(c_work(blobs))
         for p in paths:
             p.unlink()
         with _python_framing():
@@ -216,7 +257,7 @@ def main() -> None:
         [shard_bytes / t / 1e6 for t in plain_t],
         "MB/s",
         "plain write + fsync",
-        0.80,
+        TARGET,
     )
     report.add(rate_row)
 
@@ -232,6 +273,17 @@ def main() -> None:
             "the same writer framing its chunks in Python (context)",
             py_t,
             "compiled (mcap_records_compiled.pyx)",
+        )
+    )
+    floor_s = [sum(f.values()) for f in floors]
+    report.add(
+        Row(
+            "its C work alone, one core (SHA-256 + CRC32 + zstd of the same shards; context)",
+            shard_bytes / sorted(floor_s)[reps // 2] / 1e6,
+            "MB/s",
+            shard_bytes / plain_s / 1e6,
+            "plain write + fsync",
+            statistics.median(p / f for p, f in zip(plain_t, floor_s, strict=True)),
         )
     )
     report.add(Row("payload rate through the writer", payload / mcap_s / 1e6, "MB/s of received bytes"))
@@ -300,6 +352,29 @@ def main() -> None:
         f"the writing thread alone {w_cpu:.3f} s, a ceiling of {shard_bytes / w_cpu / 1e6:,.0f} MB/s): "
         "where the device is fast the ratio measures the writer's CPU (framing, CRC32, zstd, SHA-256), not "
         "the disk."
+    )
+    floor = {k: statistics.median(f[k] for f in floors) for k in floors[0]}
+    floor_total, write_cpu = sum(floor.values()), statistics.median(plain_cpu)
+    cores = os.cpu_count() or 1
+    writer_total = w_cpu + i_cpu + c_cpu
+    best_s = max(plain_s, (floor_total + write_cpu) / cores)  # that work and the write's own, every core
+    report.note(
+        f"What no framing can save: the C work every shard's bytes need took {floor_total:.3f} CPU-s per run "
+        "on one core ("
+        + ", ".join(f"{k} {v:.3f} s" for k, v in floor.items())
+        + f"), {floor_total / writer_total:.0%} of the writer's {writer_total:.3f} CPU-s; the plain write's "
+        f"own system calls took {write_cpu:.3f} CPU-s. With only that work, spread over all {cores} cores, "
+        f"a writer would take at least {best_s:.3f} s, {plain_s / best_s:.0%} of the median plain write's "
+        "rate: "
+        + (
+            "the device writes faster than the cores can hash, checksum and compress, so no framing of the "
+            "records meets the target here, only less of that work per byte."
+            if plain_s / best_s < TARGET
+            else "that work leaves room for the target; the writer's "
+            f"{writer_total - floor_total - write_cpu:.3f} CPU-s beyond it (the calls per message and the "
+            "stereo frames' split on the writing thread, the Python per chunk, the copies into the "
+            "chunks) and the GIL those stages share are what keep it from that rate."
+        )
     )
     if not rate_row.met:  # the row's own verdict (the median of the pairs' ratios)
         python_share = sum(
