@@ -2,10 +2,11 @@
 """mcap_records.Batch compiled: a chunk's records framed straight into one reused buffer, indexed in C.
 
 The Python Batch (mcap_records.py) is the reference and the fallback; this one writes the same bytes
-(tests/ingest/test_shard_format.py runs every shard test on both and compares their files byte for
-byte). What it saves, per message: the record header as a new bytes object and two list appends; per
-chunk: the join of those parts into a new buffer (page faults on fresh memory, measured at a tenth of
-the shard writer's CPU), and the index read back from the headers with numpy.
+(tests/ingest/test_shard_format.py runs every shard test on both; test_mcap_records_compiled.py
+compares their records, indexes and files byte for byte). What it saves, per message: the record
+header as a new bytes object and two list appends; per chunk: the join of those parts into a new buffer
+(page faults on fresh memory: a tenth of the shard writer's CPU, measured), and the index read back from
+the headers with numpy. The writer needs about half the CPU it did (bench/disk.py runs both).
 
 A `Batch` is the open chunk of one ShardWriter: `add` frames a record into its `Records` (the record
 header written in place, the data copied after it, its channel, log_time and offset noted), and
@@ -167,16 +168,22 @@ cdef class Records:
             _pool.append(self)
 
 
+def pooled():
+    """How many buffers the pool holds (for the tests)."""
+    return len(_pool)
+
+
 cdef Records _fresh(Py_ssize_t limit):
     """An empty Records from the pool, or a new one with room for a chunk of `limit` bytes (allocated, not
     touched: no record copied again as it grows, and no memory resident before it is written)."""
     if _pool:
         return _pool.pop()
     cdef Records records = Records()
-    records.buf = <char *>malloc(limit + (1 << 16))
+    cdef Py_ssize_t capacity = min(limit, 1 << 24) + (1 << 16)  # larger chunks grow as they fill
+    records.buf = <char *>malloc(capacity)
     if records.buf == NULL:
         raise MemoryError()
-    records.capacity = limit + (1 << 16)
+    records.capacity = capacity
     return records
 
 

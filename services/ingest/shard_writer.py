@@ -417,4 +417,6 @@ class ShardWriter:
             with contextlib.suppress(OSError):  # the file is deleted anyway
                 self._wait()
             self._file.close()
+            for batch in (self._data, self._images):  # their buffers back to the pool now, not at GC
+                batch.take().release()
         self.path.unlink(missing_ok=True)

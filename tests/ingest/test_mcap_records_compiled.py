@@ -97,3 +97,25 @@ def test_a_chunk_job_gives_its_buffer_back_only_once_it_is_done() -> None:
     job = ChunkJob(1, True, compressed.take())
     job.encode()  # compressed: the records' buffer is given back at once, the job keeps the zstd bytes
     assert job.closed is None and isinstance(job.data, bytes)
+
+
+def _drain_pool() -> list:
+    """Take every pooled buffer (returned, to keep them out of the pool)."""
+    held = []
+    while compiled.pooled():
+        batch = compiled.Batch(1 << 20, None)
+        batch.add(1, 0, 0, b"x")
+        held.append(batch)
+    return held
+
+
+def test_written_and_discarded_chunks_give_their_buffers_back(tmp_path: Path) -> None:
+    episode = build_episode("st-1", COUNTS)
+    held = _drain_pool()
+    write(tmp_path / "a.mcap.partial", episode, chunk_bytes=4096).finish({}, tmp_path / "a.mcap")
+    assert compiled.pooled() > 0  # the written chunks' buffers, for the next chunks
+    held += _drain_pool()
+    writer = write(tmp_path / "b.mcap.partial", episode, chunk_bytes=1 << 22)  # nothing closed yet
+    writer.discard()
+    assert compiled.pooled() == 2  # both open chunks' buffers, without waiting for the collector
+    assert not writer.path.exists() and held
