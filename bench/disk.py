@@ -358,24 +358,31 @@ def main() -> None:
     cores = os.cpu_count() or 1
     writer_total = w_cpu + i_cpu + c_cpu
     best_s = max(plain_s, (floor_total + write_cpu) / cores)  # that work and the write's own, every core
-    report.note(
+    floor_note = (
         f"What no framing can save: the C work every shard's bytes need took {floor_total:.3f} CPU-s per run "
         "on one core ("
         + ", ".join(f"{k} {v:.3f} s" for k, v in floor.items())
         + f"), {floor_total / writer_total:.0%} of the writer's {writer_total:.3f} CPU-s; the plain write's "
-        f"own system calls took {write_cpu:.3f} CPU-s. With only that work, spread over all {cores} cores, "
-        f"a writer would take at least {best_s:.3f} s, {plain_s / best_s:.0%} of the median plain write's "
-        "rate: "
-        + (
-            "the device writes faster than the cores can hash, checksum and compress, so no framing of the "
-            "records meets the target here, only less of that work per byte."
-            if plain_s / best_s < TARGET
-            else "that work leaves room for the target; the writer's "
-            f"{writer_total - floor_total - write_cpu:.3f} CPU-s beyond it (the calls per message and the "
-            "stereo frames' split on the writing thread, the Python per chunk, the copies into the "
-            "chunks) and the GIL those stages share are what keep it from that rate."
-        )
+        f"own system calls took {write_cpu:.3f} CPU-s."
     )
+    if not rate_row.met:
+        floor_note += (
+            f" With only that work and those calls, spread over all {cores} cores, a writer would take at "
+            f"least {best_s:.3f} s, {plain_s / best_s:.0%} of the median plain write's rate: "
+        )
+        if plain_s / best_s < TARGET:
+            floor_note += (
+                "the device writes faster than the cores can hash, checksum and compress, so no framing of "
+                "the records meets the target here, only less of that work per byte."
+            )
+        else:
+            floor_note += (
+                f"that work leaves room for the target; the writer's {writer_total - floor_total:.3f} CPU-s "
+                "beyond it (its own writes, the calls per message and the stereo frames' split on the "
+                "writing thread, the Python per chunk, the copies into the chunks) and the GIL those stages "
+                "share are what keep it from that rate."
+            )
+    report.note(floor_note)
     if not rate_row.met:  # the row's own verdict (the median of the pairs' ratios)
         python_share = sum(
             v for k, v in groups.items() if "Python" in k or k.startswith("ingest") or "framing" in k
