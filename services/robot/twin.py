@@ -257,6 +257,18 @@ class TwinRobot(Robot):
         t = np.full(n, w.model.opt.timestep)
         t[0] = w.data.time
         t = np.add.accumulate(t)[:, None]  # data.time before each step, summed as mj_step sums it
+        arms = tuple(self._servos)
+        first = segments[0]
+        if all(g.t_from == first.t_from and g.duration_s == first.duration_s for g in segments):
+            # The usual block (every arm commanded at one time, for one period): one s for all arms, and
+            # if no step falls before or past the segments, no clipping or holding. The same operations
+            # on the same numbers as below, in fewer numpy calls (the twin's Python per control period).
+            s = (t - first.t_from) / first.duration_s  # (n, 1)
+            if s[0, 0] >= 0.0 and s[-1, 0] < 1.0:
+                q_from = np.concatenate([g.q_from for g in segments])
+                span = np.concatenate([g.q_to for g in segments]) - q_from
+                q = (q_from + s * span).reshape(n, len(arms), -1)
+                return w.joint_ctrl(arms, q, (span / first.duration_s).reshape(len(arms), -1)).reshape(n, -1)
         t_from = np.array([g.t_from for g in segments])
         duration = np.array([g.duration_s for g in segments])
         q_from = np.array([g.q_from for g in segments])  # (arms, joints)
@@ -265,7 +277,6 @@ class TwinRobot(Robot):
         if w.data.time < max(g.t_from for g in segments):  # one starts later (not made by command_joints)
             s = np.where(s < 0.0, 0.0, s)  # max(s, 0.0)
         ended = s >= 1.0  # those steps hold q_to with no velocity
-        arms = tuple(self._servos)
         held = w.joint_ctrl(arms, q_to, np.zeros_like(q_to)) if ended.any() else None
         if held is not None and ended.all():
             return np.broadcast_to(held.reshape(-1), (n, held.size)).copy()

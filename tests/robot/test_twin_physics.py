@@ -94,12 +94,16 @@ def test_the_block_physics_path_equals_the_per_step_path(ticks: bool) -> None:
             _same(_episode(new, seed, ticks), _episode(old, seed, ticks))
 
 
-def test_servo_controls_for_a_block_equal_the_servos_per_step() -> None:
+# 50 steps: the segment's own (the one-s path); 60: past its end, the held rows too; "apart": the arms
+# commanded one step apart (each its own s)
+@pytest.mark.parametrize("n, apart", [(50, False), (60, False), (40, True)])
+def test_servo_controls_for_a_block_equal_the_servos_per_step(n: int, apart: bool) -> None:
     with TwinRobot(render=False) as robot:
         w = robot.world
         for arm, servo in robot._servos.items():
             servo.command_joints(w.joint_angles_rad(arm) + 0.05 * (1 if arm == "left" else -1))
-        n = 60  # past the segment's end (50 steps): the held rows too
+            if apart:
+                w.data.time += w.model.opt.timestep
         block = robot._servo_ctrl(n)
         d = w.data
         t0 = d.time
