@@ -138,6 +138,8 @@ def main() -> None:
         )
         report.add(physics_row)
         report.add(periods_row)
+        if not periods_row.met:
+            report.note(_periods_bound(periods_r, periods_bare_r, round(twin.period_s / dt)))
         report.add(
             Row(
                 "TwinRobot control periods with a 100 Hz on_tick (evaluation)",
@@ -316,6 +318,26 @@ def _rtf_with_policy(steps: int):
         result = runtime.run_episode()
         wall = time.perf_counter() - t0
     return result.steps * robot.period_s / wall, wall, result.inference_ms
+
+
+def _periods_bound(twin_r: list[float], bare_r: list[float], per: int) -> str:
+    """What the twin spends per control period beyond the bare rollout, run by run, and how the ratio
+    follows the machine's speed (the bare rate)."""
+    runs = sorted(zip(bare_r, twin_r, strict=True))  # slowest machine state first
+    extra = [per * (1 / t - 1 / b) * 1e6 for b, t in runs]  # µs per period
+    half = len(runs) // 2
+    slow, fast = runs[:half], runs[-half:]
+    ratio = lambda rs: statistics.median(t / b for b, t in rs)  # noqa: E731
+    return (
+        f"TwinRobot control periods: beyond the bare rollout of a period's {per} steps, the twin took "
+        f"{min(extra):.0f}-{max(extra):.0f} µs more a period (its Python: the servos' new segments, their "
+        "controls for the period, the F/T noise and ring, the rollout's setup), against "
+        f"{per / max(bare_r) * 1e6:.0f}-{per / min(bare_r) * 1e6:.0f} µs of stepping. The ratio follows the "
+        f"machine's state: {ratio(slow):.1%} in the {half} runs with the slowest bare rollout "
+        f"({slow[0][0]:,.0f}-{slow[-1][0]:,.0f} steps/s), {ratio(fast):.1%} in the {half} fastest "
+        f"({fast[0][0]:,.0f}-{fast[-1][0]:,.0f}): in the machine's slow state the Python slows down more "
+        "than MuJoCo's C does."
+    )
 
 
 def _profile_twin(report: Report, dt: float) -> None:
