@@ -332,11 +332,15 @@ def _periods_bound(twin_r: list[float], bare_r: list[float], per: int) -> str:
         f"TwinRobot control periods: beyond the bare rollout of a period's {per} steps, the twin took "
         f"{min(extra):.0f}-{max(extra):.0f} µs more a period (its Python: the servos' new segments, their "
         "controls for the period, the F/T noise and ring, the rollout's setup), against "
-        f"{per / max(bare_r) * 1e6:.0f}-{per / min(bare_r) * 1e6:.0f} µs of stepping. The ratio follows the "
-        f"machine's state: {ratio(slow):.1%} in the {half} runs with the slowest bare rollout "
+        f"{per / max(bare_r) * 1e6:.0f}-{per / min(bare_r) * 1e6:.0f} µs of stepping. The ratio was "
+        f"{ratio(slow):.1%} in the {half} runs with the slowest bare rollout "
         f"({slow[0][0]:,.0f}-{slow[-1][0]:,.0f} steps/s), {ratio(fast):.1%} in the {half} fastest "
-        f"({fast[0][0]:,.0f}-{fast[-1][0]:,.0f}): in the machine's slow state the Python slows down more "
-        "than MuJoCo's C does."
+        f"({fast[0][0]:,.0f}-{fast[-1][0]:,.0f})"
+        + (
+            ": in the machine's slow state the Python slows down more than MuJoCo's C does."
+            if ratio(fast) - ratio(slow) > 0.02
+            else ": here it does not follow the machine's state."
+        )
     )
 
 
