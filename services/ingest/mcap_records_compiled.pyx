@@ -112,7 +112,7 @@ cdef class Records:
     def indexing(self):
         """The chunk's MessageIndex records and ChunkIndex figures, as mcap_records.message_indexes reads
         them off the headers: a channel's entries in record order, channels ascending."""
-        cdef Py_ssize_t i, at, n, ch, channels = 0
+        cdef Py_ssize_t i, n, ch, channels = 0
         cdef uint64_t start = <uint64_t>-1, end = 0, t
         cdef Py_ssize_t *counts
         cdef Py_ssize_t *fill
@@ -162,8 +162,9 @@ cdef class Records:
         return self
 
     def release(self):
-        """The chunk is written: its buffer may be reused (unless something still reads it)."""
-        if self.exports == 0 and len(_pool) < POOL_SIZE:
+        """The chunk is written: its buffer may be reused (unless something still reads it; an empty
+        batch's Records, which never had one, is not kept)."""
+        if self.buf != NULL and self.exports == 0 and len(_pool) < POOL_SIZE:
             self.size = self.count = 0
             _pool.append(self)
 
@@ -229,7 +230,7 @@ cdef class Batch:
 
     def add_parts(self, uint16_t channel, uint32_t sequence, uint64_t log_time, tuple parts):
         """One record whose data is the concatenation of `parts`; no limit check (the caller closes)."""
-        cdef Py_ssize_t n = 0, i
+        cdef Py_ssize_t n = 0
         cdef Py_buffer view
         for part in parts:
             n += len(part)

@@ -119,3 +119,5 @@ def test_written_and_discarded_chunks_give_their_buffers_back(tmp_path: Path) ->
     writer.discard()
     assert compiled.pooled() == 2  # both open chunks' buffers, without waiting for the collector
     assert not writer.path.exists() and held
+    compiled.Batch(1 << 20, None).take().release()  # an empty batch's records: no buffer to keep
+    assert compiled.pooled() == 2
